@@ -110,57 +110,20 @@ def _is_carmen(path: str) -> bool:
 
 
 def _simulate(args: argparse.Namespace) -> None:
-    import os
-    import shutil
-    import tempfile
-
-    from opere_rl.data import build_dataset
     from opere_rl.envs.exploration import ExplorationEnv
     from opere_rl.envs.policies import BehaviourPolicy, NearestFrontierPolicy, TargetPolicy
-    from opere_rl.envs.rollout import candidate_policy, run_episode
-    from opere_rl.io.logs import iter_log_episodes
-    from opere_rl.io.mcap import McapSensorWriter
+    from opere_rl.envs.simulate import simulate_dataset
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    out = Path(args.out).absolute()
-    if out.exists() and not args.overwrite:
-        raise OpereError("already exists (pass --overwrite to replace it)", out)
     env = ExplorationEnv(args.world, world_seed=args.world_seed, max_steps=args.max_steps)
     policies = {"behaviour": BehaviourPolicy(args.seed), "target": TargetPolicy(), "nearest": NearestFrontierPolicy()}
-    policy = policies[args.policy]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".simulating", dir=out.parent))
-    try:
-        (work / "logs").mkdir()
-        logs, returns = [], []
-        with tqdm(range(args.episodes), desc=f"simulate {env.world.name}", unit="episode", disable=args.quiet) as bar:
-            for index in bar:
-                if isinstance(policy, BehaviourPolicy):
-                    policy.reset(index)  # the behaviour policy's weights change every episode
-                log = work / "logs" / f"episode_{index:04d}.mcap"
-                with McapSensorWriter(log) as writer:
-                    episode = run_episode(env, candidate_policy(policy), seed=args.seed * 1_000_003 + index, episode=index, writer=writer)
-                logs.append(log)
-                returns.append(float(episode["next", "reward"].sum()))
-                bar.set_postfix_str(f"{episode.shape[0]} steps, return {returns[-1]:.1f}")
-        options = env.trajectory_options
-        episodes = (
-            episode
-            for index, log in enumerate(logs)
-            for episode in iter_log_episodes(
-                log, first_episode=index, camera_size=options.camera_size,
-                reward_weights=options.reward_weights, mapping=options.mapping,
-            )
-        )
-        buffer = build_dataset(episodes, work / "dataset", gamma=args.gamma)
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(work, out)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    mean = sum(returns) / len(returns)
-    print(f"{args.episodes} episodes ({len(buffer)} steps) of the {args.policy} policy in {env.world.name}; mean return {mean:.2f}")
-    print(f"MCAP logs in {out / 'logs'}, dataset in {out / 'dataset'}")
+    result = simulate_dataset(
+        env, policies[args.policy], args.out, episodes=args.episodes, seed=args.seed,
+        gamma=args.gamma, overwrite=args.overwrite, progress=not args.quiet,
+    )
+    mean = sum(result.returns) / len(result.returns)
+    print(f"{args.episodes} episodes ({result.steps} steps) of the {args.policy} policy in {env.world.name}; mean return {mean:.2f}")
+    print(f"MCAP logs in {result.logs[0].parent}, dataset in {result.dataset}")
 
 
 def _topics(args: argparse.Namespace) -> None:

@@ -17,6 +17,7 @@ ACTION = "action"  # int64 []: index of the chosen candidate
 ACTION_LOG_PROB = "action_log_prob"  # float32 []: behaviour log-probability
 EPISODE = "episode"  # int64 []
 STEP = "step"  # int64 []
+STAMP = "stamp"  # float64 []: log time of the step (s), where the reader was asked to keep it
 OBSERVATION = "observation"  # generic (non-exploration) state
 
 NEXT = "next"

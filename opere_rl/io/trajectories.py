@@ -18,6 +18,12 @@ starts a new one (with a fresh map) once every stream speaks again; ``"hold"``
 keeps the last message; ``"error"`` raises :class:`~opere_rl.errors.OpereError`.
 An episode's last step has ``("next", "done")``; it is ``terminated`` where the
 log ends and ``truncated`` where a gap cut it.
+
+``episode_steps`` cuts a long run into episodes of that many steps: each cut
+ends the episode (``terminated``, as at the log's end: the run's budget is
+spent, so its Monte-Carlo returns stop there and TD(0) does not bootstrap past
+it) and the next one starts at the following tick with a fresh map. With
+``stamps`` each step also holds its log time, ``stamp`` float64 [] (s).
 """
 
 from __future__ import annotations
@@ -61,10 +67,14 @@ class TrajectoryOptions:
     mapping: MappingOptions = field(default_factory=MappingOptions)
     reorder_window_s: float = 1.0  # see opere_rl.io.stream.reorder_by_stamp
     cloud_beams: int = 720  # PointCloud2 → scan azimuth bins
+    episode_steps: int | None = None  # cut episodes after this many steps (fresh map); None: no cut
+    stamps: bool = False  # store each step's log time as ``stamp``
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0:
             raise ValueError(f"rate_hz must be positive, got {self.rate_hz}")
+        if self.episode_steps is not None and self.episode_steps < 1:
+            raise ValueError(f"episode_steps must be at least 1, got {self.episode_steps}")
         if self.on_gap not in ("split", "hold", "error"):
             raise ValueError(f"on_gap must be 'split', 'hold' or 'error', got {self.on_gap!r}")
 
@@ -112,10 +122,11 @@ class ReadReport:
 
 @dataclass
 class _Tick:
-    """One decision step's observation (and the decision taken there, if logged)."""
+    """One decision step's observation (and the decision taken there, if logged), and its log time where kept."""
 
     observation: dict[str, np.ndarray]
     decision: Decision | None
+    stamp: float | None = None
 
 
 class SensorState:
@@ -276,7 +287,9 @@ class TrajectoryBuilder:
         if self._sensors.pose is None or (self._camera and self._sensors.frame is None):
             return finished
         observation = self._sensors.observation(camera=self._camera, decision=decision)
-        self._ticks.append(_Tick(observation, decision))
+        self._ticks.append(_Tick(observation, decision, stamp if self.options.stamps else None))
+        if self.options.episode_steps is not None and len(self._ticks) > self.options.episode_steps:
+            finished += self._close_episode(truncated=False)
         return finished
 
     def _close_episode(self, *, truncated: bool) -> list[TensorDict]:
@@ -313,8 +326,8 @@ def episode_tensordict(ticks: list[_Tick], *, episode: int, truncated: bool, wei
     """Stack T+1 ticks into T transitions (flat [T], the key contract).
 
     Step t holds tick t's observation, the decision taken there (if logged),
-    and under ``"next"`` tick t+1's observation and R(t). The last step is
-    done, and terminated or truncated.
+    its ``stamp`` (where the ticks have one), and under ``"next"`` tick t+1's
+    observation and R(t). The last step is done, and terminated or truncated.
     """
     obs_keys = list(ticks[0].observation)
     stacked = {key: torch.from_numpy(np.stack([tick.observation[key] for tick in ticks])) for key in obs_keys}
@@ -338,6 +351,8 @@ def episode_tensordict(ticks: list[_Tick], *, episode: int, truncated: bool, wei
         },
         batch_size=[steps],
     )
+    if all(tick.stamp is not None for tick in ticks):
+        data[keys.STAMP] = torch.tensor([tick.stamp for tick in ticks[:-1]], dtype=torch.float64)
     decisions = [tick.decision for tick in ticks[:-1]]
     if all(d is not None for d in decisions):
         data[keys.ACTION] = torch.tensor([d.action for d in decisions], dtype=torch.int64)

@@ -62,6 +62,7 @@ class OnlineTDAdapter:
     Attributes:
         module: θ', the adapted copy.
         skipped: updates skipped since the last :meth:`reset` (non-finite loss or gradient).
+        last_members: every member's prediction ``[E]`` from the last :meth:`step` (the spread behind its minimum).
     """
 
     def __init__(
@@ -103,11 +104,18 @@ class OnlineTDAdapter:
         self.module.load_state_dict(self._offline_state)
         self.optimizer = torch.optim.Adam(self.module.parameters(), lr=self.lr, **self.optimizer_kwargs)
         self.skipped = 0
+        self.last_members: torch.Tensor | None = None
 
     def predict(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The min-ensemble estimate ``[..., 1]`` of θ' for the state in ``tensordict`` (eval mode, no gradient)."""
+        return self._predict(tensordict)[0]
+
+    def _predict(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The estimate ``[..., 1]`` and the member values ``[..., E, 1]``."""
+        keys = self.loss.tensor_keys
         with torch.no_grad(), eval_mode(self.module):
-            return self.module(tensordict.copy()).get(self.loss.tensor_keys.value)
+            out = self.module(tensordict.copy())
+            return out.get(keys.value), _member_values(out, keys.value, keys.value_members)
 
     def _pair_values(self, transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """One forward pass of θ' (its current mode, with gradient) on the stacked (s, s') of a transition ``[1]``.
@@ -161,14 +169,14 @@ class OnlineTDAdapter:
         if transition.numel() != 1:
             raise ValueError(f"step takes one transition, got batch size {tuple(transition.batch_size)}")
         transition = transition.reshape(1)
-        if not self.fused:
-            prediction = self.predict(transition).reshape(())
+        if not self.fused or self.updates_per_step < 1:
+            prediction, members = self._predict(transition)
+            self.last_members = members.reshape(-1)
             for _ in range(self.updates_per_step):
                 self._update(transition)
-            return prediction
-        if self.updates_per_step < 1:
-            return self.predict(transition).reshape(())
+            return prediction.reshape(())
         members, prediction = self._pair_values(transition)  # θ' before the update: the prediction
+        self.last_members = members[0, :, 0].detach()
         self._update(transition, members)
         for _ in range(self.updates_per_step - 1):
             self._update(transition)

@@ -1,0 +1,89 @@
+"""Per-candidate networks for the baselines: one score per candidate viewpoint from the state images and the candidate's features.
+
+The same network is FQE's Q(s, a) (``action_value``), behaviour cloning's
+logits and DICE's ν(s, a) / ζ(s, a): the action set of a state is its K
+candidates, so a score is a function of the state's encoding and of the
+candidate's features (:data:`opere_rl.keys.CANDIDATE_FEATURES`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+
+from opere_rl.keys import CANDIDATES, MAP_IMAGE, NUM_CANDIDATE_FEATURES, PIXELS
+from opere_rl.modules.encoders import Pretrained, build_encoder
+
+
+def squash_features(candidates: torch.Tensor) -> torch.Tensor:
+    """sign(x)·log(1 + |x|): metres, radians and cell counts brought to one scale, order kept."""
+    return candidates.sign() * candidates.abs().log1p()
+
+
+class CandidateScoreNet(nn.Module):
+    """Scores ``[..., K]`` of the K candidates of a state.
+
+    ``forward(*images, candidates)``: the images in the order of ``inputs``
+    (uint8 or float ``[..., 3, H, W]``), ``candidates`` float ``[..., K, F]``.
+    Each image goes through its own encoder; the concatenated state features
+    and each candidate's squashed features (:func:`squash_features`) go through
+    one MLP giving that candidate's score. With ``inputs=()`` the scores read
+    the candidates only (a policy of the candidates' features, e.g. a cloned
+    planner).
+
+    Args:
+        encoder: encoder name (``"mobilenet_v3_small"``).
+        pretrained: as for :class:`~opere_rl.modules.DualEncoderValueNet`.
+        hidden: width of the MLP's two hidden layers.
+        inputs: names of the image inputs.
+        candidate_features: F.
+        channels_last: run the encoders in channels-last memory format.
+    """
+
+    def __init__(
+        self,
+        encoder: str = "mobilenet_v3_small",
+        pretrained: Pretrained = False,
+        hidden: int = 256,
+        inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+        candidate_features: int = NUM_CANDIDATE_FEATURES,
+        *,
+        channels_last: bool = True,
+    ):
+        super().__init__()
+        self.inputs = tuple(inputs)
+        self.encoders = nn.ModuleList(build_encoder(encoder, pretrained, channels_last=channels_last) for _ in self.inputs)
+        state_features = sum(e.out_features for e in self.encoders)
+        self.head = nn.Sequential(
+            nn.Linear(state_features + candidate_features, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        *images, candidates = args
+        if len(images) != len(self.inputs):
+            raise TypeError(f"expected {len(self.inputs)} images {self.inputs} and the candidates, got {len(args)} tensors")
+        features = squash_features(candidates.float())
+        if images:
+            state = torch.cat([enc(img) for enc, img in zip(self.encoders, images)], dim=-1)
+            features = torch.cat([state.unsqueeze(-2).expand(*features.shape[:-1], state.shape[-1]), features], dim=-1)
+        return self.head(features).squeeze(-1)
+
+
+def candidate_score_module(
+    out_key: NestedKey,
+    *,
+    inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+    candidates_key: NestedKey = CANDIDATES,
+    **net_kwargs,
+) -> TensorDictModule:
+    """A :class:`CandidateScoreNet` as a TensorDict module reading ``(*inputs, candidates_key)`` and writing ``out_key`` ``[..., K]``."""
+    net = CandidateScoreNet(inputs=inputs, **net_kwargs)
+    return TensorDictModule(net, in_keys=[*inputs, candidates_key], out_keys=[out_key])

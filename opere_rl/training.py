@@ -1,0 +1,112 @@
+"""Offline training loop shared by every estimator: epochs of shuffled minibatches through a loss module.
+
+The loss is any :class:`torchrl.objectives.LossModule` returning ``loss_*``
+entries (their sum is minimised); ``after_step`` runs after every optimiser
+step (e.g. :meth:`~opere_rl.objectives.FQELoss.update_target`). Batches are
+drawn under a generator seeded by ``seed``, so a run is a function of its seed
+on a given machine.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from tqdm.auto import tqdm
+
+
+@dataclass(frozen=True)
+class OfflineTraining:
+    """The budget of one offline training run.
+
+    Args:
+        epochs: passes over the data.
+        batch_size: steps per minibatch (the last, smaller batch of an epoch is dropped
+            where it would hold a single step: BatchNorm cannot train on one sample).
+        lr: Adam's learning rate.
+        weight_decay: Adam's weight decay.
+        max_grad_norm: clip the gradient norm to this where given.
+    """
+
+    epochs: int = 5
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    max_grad_norm: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
+            raise ValueError(f"need epochs >= 1, batch_size >= 2 and lr > 0, got {self}")
+
+
+def batches_per_epoch(n: int, batch_size: int) -> int:
+    """Minibatches of one epoch over ``n`` steps (a trailing batch of one step is dropped)."""
+    full, rest = divmod(n, batch_size)
+    return full + (rest > 1)
+
+
+def train_offline(
+    loss: nn.Module,
+    data: TensorDictBase,
+    training: OfflineTraining,
+    *,
+    seed: int,
+    after_step: Callable[[], None] | None = None,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+    progress: bool = True,
+    desc: str = "train",
+) -> list[dict[str, float]]:
+    """Minimise the sum of ``loss(batch)``'s ``loss_*`` entries with Adam.
+
+    Args:
+        loss: a loss module; its parameters (network and loss's own) are optimised.
+        data: flat [N] steps (in memory or memmap) holding the keys the loss reads;
+            batches are gathered by index, so a memmap dataset is never loaded whole.
+        training: the budget.
+        seed: seeds the batch order.
+        after_step: called after every optimiser step.
+        on_epoch: called with (epoch, mean of each loss output over the epoch).
+        progress: show a progress bar over the batches.
+        desc: the progress bar's label.
+
+    Returns:
+        per epoch, the mean of each scalar entry of the loss's output.
+    """
+    n = data.shape[0]
+    if n < 2:
+        raise ValueError(f"need at least 2 steps to train on, got {n}")
+    batch_size = min(training.batch_size, n)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    optimiser = torch.optim.Adam(params, lr=training.lr, weight_decay=training.weight_decay)
+    generator = torch.Generator().manual_seed(int(seed))
+    per_epoch = batches_per_epoch(n, batch_size)
+    history: list[dict[str, float]] = []
+    loss.train()
+    with tqdm(total=training.epochs * per_epoch, desc=desc, unit="batch", disable=not progress, leave=False) as bar:
+        for epoch in range(training.epochs):
+            order = torch.randperm(n, generator=generator)
+            sums: dict[str, float] = {}
+            for b in range(per_epoch):
+                batch = data[order[b * batch_size : (b + 1) * batch_size]]
+                out = loss(batch)
+                total = sum(v for k, v in out.items() if k.startswith("loss_"))
+                optimiser.zero_grad(set_to_none=True)
+                total.backward()
+                if training.max_grad_norm is not None:
+                    nn.utils.clip_grad_norm_(params, training.max_grad_norm)
+                optimiser.step()
+                if after_step is not None:
+                    after_step()
+                for k, v in out.items():
+                    if v.numel() == 1:
+                        sums[k] = sums.get(k, 0.0) + float(v.detach())
+                bar.update()
+                bar.set_postfix_str(f"epoch {epoch + 1} loss {float(total.detach()):.3g}")
+            history.append({k: v / per_epoch for k, v in sums.items()})
+            if on_epoch is not None:
+                on_epoch(epoch, history[-1])
+    loss.eval()
+    return history

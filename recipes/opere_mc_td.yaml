@@ -1,0 +1,69 @@
+# OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
+# The default is sized to finish in about 15 minutes on a 2-core CPU; `preset=paper` is the paper's scale.
+defaults:
+  - _self_
+  - preset: default
+
+envs: [corridor, room, mine, cave]
+seed: 0              # base seed: run i uses seed + i
+num_seeds: 2         # tables give [mean, std] over these runs
+threads: 2           # torch CPU threads for training (online steps run on one)
+output_dir: outputs/opere_mc_td/${now:%Y-%m-%d_%H-%M-%S}
+ground_truth: episode  # episode: per-state MC return of the test episode (the paper's); rollouts: also rollout values
+progress: true
+
+env:
+  world_seed: 0
+  camera_size: 32
+  map_size: 32
+  max_steps: 100     # steps of 0.5 s per simulated episode
+
+data:
+  train_episodes: 4  # behaviour-policy episodes (training data)
+  test_episodes: 2   # target-policy episodes (test data)
+  gamma: 1.0
+
+model:
+  hidden: 128
+  members: 2         # N_V, the ensemble size
+  pretrained: false  # true: torchvision ImageNet weights from the local torch cache
+
+train:
+  epochs: 4
+  batch_size: 32
+  lr: 1.0e-3
+
+online:
+  lr: 1.0e-4
+  updates_per_step: 1
+
+baselines:
+  gamma: ${data.gamma}
+  is_clip: 5.0       # per-decision importance ratios clipped here
+  bc_epochs: 20      # behaviour cloning of π_B for IS (candidate features only: cheap)
+  bc_lr: 1.0e-2
+  fqe_tau: 0.01
+  dice: bestdice
+
+regret:
+  per_episode: 3     # evenly spaced branching steps examined per test episode
+  rollouts: 2        # expert: rollouts of the target policy per candidate
+  horizon: 30        # expert: steps per rollout
+  min_margin: 0.05   # keep decisions where the expert's best beats the runner-up by this fraction
+  gamma: ${data.gamma}
+  processes: 1
+
+closed_loop:
+  steps: 60          # mission length (steps of 0.5 s), the same for every method
+
+rollouts:            # only with ground_truth=rollouts
+  stride: 10
+  n: 4
+  processes: 2
+
+hydra:
+  run:
+    dir: ${output_dir}
+  job:
+    chdir: false
+  output_subdir: .hydra

@@ -1,0 +1,374 @@
+"""Pieces of the OPERE recipe (``opere_mc_td.py``): building the models from the config, training
+each estimator, predicting on the test episodes, decision points and closed-loop runs.
+
+Every function takes plain arguments (the config's sections) and the opere_rl
+library does the work; this file only wires it the way the paper's
+evaluation needs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from opere_rl import keys
+from opere_rl.envs import ExplorationEnv, TargetPolicy, expert_choice
+from opere_rl.envs.lookahead import env_candidate_states
+from opere_rl.envs.policies import CandidatePolicy
+from opere_rl.envs.simulate import episode_seed
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode
+from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
+from opere_rl.objectives.bc import LOGITS, masked_log_probs, write_action_log_prob
+from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
+from opere_rl.online import OnlineTDAdapter
+from opere_rl.training import OfflineTraining, train_offline
+
+IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
+
+
+@dataclass(frozen=True)
+class Scorer:
+    """A method's scores float [K] of the current state's candidates: ``score(observation, lookahead)``,
+    ``lookahead`` the states the candidates lead to (:func:`env_candidate_states`) where ``needs_lookahead``, else None."""
+
+    score: Callable[[dict, dict | None], np.ndarray]
+    needs_lookahead: bool
+
+
+# ---- bookkeeping ---------------------------------------------------------------------------
+#: Progress bars on (the recipe's ``progress`` setting; :func:`set_progress`).
+_PROGRESS = {"on": True}
+
+
+def set_progress(on: bool) -> None:
+    _PROGRESS["on"] = bool(on)
+
+
+def progress_bar(**kwargs) -> tqdm:
+    """A transient tqdm bar, shown unless progress is off."""
+    return tqdm(disable=not _PROGRESS["on"], leave=False, **kwargs)
+
+
+def stage_seed(*parts: Any) -> int:
+    """A seed for one stage of one run, a function of its name parts only (so a resumed run reseeds identically)."""
+    return zlib.crc32("/".join(map(str, parts)).encode()) & 0x7FFFFFFF
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` (or JSON for a ``.json`` path) to a temporary file, then moved into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    if path.suffix == ".json":
+        tmp.write_text(json.dumps(obj, indent=1))
+    else:
+        torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load(path: Path) -> Any:
+    if path.suffix == ".json":
+        return json.loads(path.read_text())
+    return torch.load(path, weights_only=False)
+
+
+# ---- models --------------------------------------------------------------------------------
+def value_ensemble(model_cfg, members: int, seed: int) -> MinEnsembleValue:
+    """The min-ensemble of DualEncoderValueNets (camera + map encoders per member)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return MinEnsembleValue(
+            lambda: DualEncoderValueNet(hidden=model_cfg.hidden, pretrained=model_cfg.pretrained), num_members=members
+        )
+
+
+def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True):
+    """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return candidate_score_module(
+            out_key, inputs=IMAGE_KEYS if images else (), hidden=model_cfg.hidden, pretrained=model_cfg.pretrained
+        )
+
+
+def budget(train_cfg) -> OfflineTraining:
+    return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr)
+
+
+# ---- data ----------------------------------------------------------------------------------
+def policy_probs(policy: CandidatePolicy, candidates: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """π(·|s) float32 [N, K] of a candidate policy; rows without a valid candidate (episode ends) are 0."""
+    valid = mask.any(-1)
+    probs = torch.zeros(mask.shape, dtype=torch.float32)
+    if valid.any():
+        probs[valid] = policy.probs_of(candidates[valid], mask[valid]).float()
+    return probs
+
+
+def with_target_probs(data: TensorDictBase, policy: CandidatePolicy) -> TensorDictBase:
+    """A shallow copy of ``data`` [N] with ``("target", "action_probs")`` at s and s' (what FQE, IS and DICE read)."""
+    out = data.copy()
+    out.set(keys.NEXT, data.get(keys.NEXT).copy())
+    for root in (out, out.get(keys.NEXT)):
+        root.set(keys.TARGET_ACTION_PROBS, policy_probs(policy, root.get(keys.CANDIDATES)[:], root.get(keys.CANDIDATE_MASK)[:]))
+    return out
+
+
+def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple, batch_size: int = 64) -> TensorDict:
+    """``module`` in eval mode under inference mode over ``data`` [N] in chunks; its ``out_keys`` [N, ...]."""
+    parts = []
+    with torch.inference_mode(), eval_mode(module):
+        for start in range(0, data.shape[0], batch_size):
+            parts.append(module(data[start : start + batch_size].copy()).select(*out_keys))
+    return torch.cat(parts)
+
+
+# ---- training --------------------------------------------------------------------------------
+def train_mc(value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str) -> MinEnsembleValue:
+    """Offline MC pre-training (every member on ``mc_return``)."""
+    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=log, desc=name, progress=_PROGRESS["on"])
+    return value.eval()
+
+
+def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log) -> MinEnsembleValue:
+    """The IS baseline as OPERE ran it: clone π_B from the logged actions, then regress V on the
+    per-decision importance-weighted returns G_t (``ISValueLoss``'s targets over whole episodes)."""
+    behaviour = candidate_network(model_cfg, LOGITS, seed, images=False)
+    bc_training = OfflineTraining(epochs=cfg.bc_epochs, batch_size=training.batch_size, lr=cfg.bc_lr)
+    train_offline(
+        BehaviourCloningLoss(behaviour), data.select(keys.CANDIDATES, keys.CANDIDATE_MASK, keys.ACTION), bc_training,
+        seed=seed, desc="IS: clone π_B", progress=_PROGRESS["on"],
+    )
+    cloned = data.copy()
+    write_action_log_prob(behaviour, cloned)
+    targets = ISValueLoss(value, gamma=cfg.gamma, clip=cfg.is_clip).targets(cloned)
+    cloned.set("is_return", targets)
+    loss = MCValueLoss(value)
+    loss.set_keys(mc_return="is_return")
+    train_offline(loss, cloned, training, seed=seed, on_epoch=log, desc="IS", progress=_PROGRESS["on"])
+    return value.eval()
+
+
+def fqe_loss(model_cfg, cfg, seed: int) -> FQELoss:
+    """FQE with a per-candidate Q network (same encoders as the value ensemble); its state dict is the checkpoint."""
+    return FQELoss(candidate_network(model_cfg, ACTION_VALUE, seed), gamma=cfg.gamma, tau=cfg.fqe_tau)
+
+
+def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log) -> FQELoss:
+    train_offline(loss, data, training, seed=seed, after_step=loss.update_target, on_epoch=log, desc="FQE", progress=_PROGRESS["on"])
+    return loss.eval()
+
+
+def dice_loss(model_cfg, cfg, seed: int) -> DICELoss:
+    """DICE (``cfg.dice``: BestDICE by default) with per-candidate ν and ζ networks."""
+    nu = candidate_network(model_cfg, "nu", seed)
+    zeta = candidate_network(model_cfg, "zeta", seed + 1)
+    return DICELoss(nu, zeta, gamma=cfg.gamma, **DICE_VARIANTS[cfg.dice])
+
+
+def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, cfg, seed: int, log) -> DICELoss:
+    train_offline(loss, data, training, seed=seed, on_epoch=log, desc=f"DICE ({cfg.dice})", progress=_PROGRESS["on"])
+    return loss.eval()
+
+
+@contextmanager
+def threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` inside (batch-1 online work runs fastest on one)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+# ---- value predictions on test episodes ------------------------------------------------------
+def ensemble_predictions(value: MinEnsembleValue, data: TensorDictBase) -> dict[str, torch.Tensor]:
+    """``value`` [N] (the min) and ``members`` [N, E] of a fixed ensemble."""
+    out = batched_eval(value, data.select(*value.in_keys), (keys.STATE_VALUE, "state_value_members"))
+    return {"value": out[keys.STATE_VALUE][:, 0], "members": out["state_value_members"][..., 0]}
+
+
+def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tensor:
+    """V(s) = Σ_a π(a|s) Q(s, a) [N] of FQE's Q network or DICE's ν (its Q^π)."""
+    network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
+    params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
+    out_key = ACTION_VALUE if isinstance(loss, FQELoss) else "nu"
+    with params.to_module(network):
+        q = batched_eval(network, data.select(*IMAGE_KEYS, keys.CANDIDATES), (out_key,)).get(out_key)
+    return fqe_state_value(q, data.get(keys.TARGET_ACTION_PROBS), data.get(keys.CANDIDATE_MASK)[:])[:, 0]
+
+
+def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase], desc: str, points: list[dict] = ()) -> dict[str, Any]:
+    """Algorithm 2 on each test episode: predict V(s_t), then a TD(0) update on (s_t, r_t, s_{t+1});
+    the adapter resets to the offline weights at each episode's start.
+
+    Returns ``value`` [N], ``members`` [N, E] and ``picks``: at each decision point
+    (:func:`decision_points`), the candidate θ' picks then (adapted on the episode's
+    transitions before that step, never after).
+    """
+    wanted = {(p["episode"], p["step"]): i for i, p in enumerate(points)}
+    values, members, picks = [], [], [None] * len(points)
+    total = sum(e.shape[0] for e in episodes)
+    with progress_bar(total=total, desc=desc, unit="step") as bar:
+        for index, episode in enumerate(episodes):
+            adapter.reset()
+            for t in range(episode.shape[0]):
+                if (index, t) in wanted:
+                    i = wanted[index, t]
+                    picks[i] = regret_picks([points[i]], value_scorer(adapter.module))[0]
+                values.append(adapter.step(episode[t : t + 1]))
+                members.append(adapter.last_members)
+                bar.update()
+    return {"value": torch.stack(values), "members": torch.stack(members), "picks": picks}
+
+
+def split_by_episode(data: TensorDictBase) -> list[TensorDictBase]:
+    """The episodes of flat ``data`` [N] (contiguous), in order, in memory."""
+    _, counts = torch.unique_consecutive(data.get(keys.EPISODE)[:].as_subclass(torch.Tensor), return_counts=True)
+    bounds = [0, *torch.cumsum(counts, 0).tolist()]
+    return [data[a:b].clone() for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+# ---- decisions: candidate scores ---------------------------------------------------------------
+def value_scorer(value: torch.nn.Module) -> Scorer:
+    """Scores = V(ŝ_k) of the states the candidates lead to (built from the known map)."""
+
+    def score(observation: dict, lookahead: dict) -> np.ndarray:
+        batch = TensorDict({k: torch.from_numpy(lookahead[k]) for k in IMAGE_KEYS}, batch_size=[len(lookahead[keys.MAP_IMAGE])])
+        with torch.inference_mode(), eval_mode(value):
+            return value(batch).get(keys.STATE_VALUE)[:, 0].numpy()
+
+    return Scorer(score, needs_lookahead=True)
+
+
+def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
+    """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s."""
+    network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
+    params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
+    out_key = ACTION_VALUE if isinstance(loss, FQELoss) else "nu"
+
+    def score(observation: dict, lookahead: dict) -> np.ndarray:
+        batch = TensorDict({k: torch.from_numpy(observation[k])[None] for k in (*IMAGE_KEYS, keys.CANDIDATES)}, batch_size=[1])
+        with torch.inference_mode(), params.to_module(network), eval_mode(network):
+            return network(batch).get(out_key)[0].numpy()
+
+    return Scorer(score, needs_lookahead=False)
+
+
+def frontier_scorer(policy: CandidatePolicy) -> Scorer:
+    """The frontier planner's own scores (its probabilities): its greedy pick."""
+    return Scorer(lambda observation, lookahead: np.asarray(policy.probs(observation), dtype=np.float64), needs_lookahead=False)
+
+
+def best_valid(scores: np.ndarray, mask: np.ndarray) -> int:
+    """The valid candidate with the highest score (the first among ties)."""
+    return int(np.argmax(np.where(mask, scores, -np.inf)))
+
+
+# ---- decision points and regret ------------------------------------------------------------------
+def replay_states(env: ExplorationEnv, seed: int, actions: torch.Tensor, steps: set[int]) -> dict[int, dict]:
+    """Snapshots of an episode at ``steps``, replayed from ``env.reset(seed=seed)`` with its logged ``actions``."""
+    env.reset(seed=seed)
+    states = {}
+    for t, action in enumerate(actions.tolist()):
+        if t in steps:
+            states[t] = env.get_state()
+        if t >= max(steps):
+            break
+        env.step(int(action))
+    return states
+
+
+def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: int, cfg, target: CandidatePolicy) -> list[dict]:
+    """Branching decisions of the test episodes: evenly spaced steps with ≥ 2 valid candidates, kept
+    where the expert's margin (best minus runner-up value, by rollouts of the target policy) is at
+    least ``cfg.min_margin`` of the best value. Each keeps its snapshot's observation, the states its
+    candidates lead to (known map only), the logged action and the expert's choice."""
+    points = []
+    bar = progress_bar(total=len(episodes) * cfg.per_episode, desc="decision points", unit="point")
+    for index, episode in enumerate(episodes):
+        mask = episode.get(keys.CANDIDATE_MASK)
+        branching = torch.nonzero(mask.sum(-1) >= 2).squeeze(-1).tolist()
+        if not branching:
+            continue
+        picks = sorted({branching[int(i)] for i in np.linspace(0, len(branching) - 1, cfg.per_episode).round()})
+        snapshots = replay_states(env, episode_seed(seed, index), episode.get(keys.ACTION), set(picks))
+        for t in picks:
+            expert = expert_choice(
+                env, snapshots[t], target, cfg.rollouts, cfg.gamma, max_steps=cfg.horizon,
+                seed=stage_seed("expert", seed, index, t), processes=cfg.processes, progress=False,
+            )
+            bar.update()
+            if not expert.margin >= cfg.min_margin * abs(float(expert.values[expert.action])):
+                continue
+            observation = env.set_state(snapshots[t])
+            points.append({
+                "episode": index, "step": t, "expert": expert.action, "margin": expert.margin,
+                "logged": int(episode.get(keys.ACTION)[t]), "observation": observation,
+                "lookahead": env_candidate_states(env, observation),
+            })
+    bar.close()
+    return points
+
+
+def regret_picks(points: list[dict], scorer: Scorer) -> list[int]:
+    return [best_valid(scorer.score(p["observation"], p["lookahead"]), p["observation"][keys.CANDIDATE_MASK]) for p in points]
+
+
+# ---- closed loop ---------------------------------------------------------------------------------
+def transition(observation: dict, next_observation: dict, reward: float, terminated: bool, truncated: bool) -> TensorDict:
+    """One real transition [1] with the value inputs at s and s', for the online TD(0) update."""
+    td = TensorDict({k: torch.from_numpy(observation[k])[None] for k in IMAGE_KEYS}, batch_size=[1])
+    td[keys.NEXT] = TensorDict({
+        **{k: torch.from_numpy(next_observation[k])[None] for k in IMAGE_KEYS},
+        keys.REWARD: torch.tensor([[reward]], dtype=torch.float32),
+        keys.DONE: torch.tensor([[terminated or truncated]]),
+        keys.TERMINATED: torch.tensor([[terminated]]),
+        keys.TRUNCATED: torch.tensor([[truncated]]),
+    }, batch_size=[1])
+    return td
+
+
+def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None, desc: str = "") -> dict[str, list[float]]:
+    """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate.
+
+    With ``adapter``, its module adapts online on every real transition (TD(0)) and
+    is the one that scores. Returns the camera and LiDAR coverage fractions after each step
+    (held at their last values once exploration ends early).
+    """
+    observation, info = env.reset(seed=seed)
+    coverage = {"camera": [info["camera_coverage"]], "lidar": [info["lidar_coverage"]]}
+    if adapter is not None:
+        adapter.reset()
+    for _ in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
+        lookahead = env_candidate_states(env, observation) if scorer.needs_lookahead else None
+        action = best_valid(scorer.score(observation, lookahead), observation[keys.CANDIDATE_MASK])
+        next_observation, reward, terminated, truncated, info = env.step(action)
+        coverage["camera"].append(info["camera_coverage"])
+        coverage["lidar"].append(info["lidar_coverage"])
+        if adapter is not None:
+            adapter.step(transition(observation, next_observation, reward, terminated, truncated))
+        if terminated or truncated:
+            break
+        observation = next_observation
+    for series in coverage.values():
+        series.extend([series[-1]] * (env.max_steps + 1 - len(series)))
+    return coverage
+
+
+def exploration_fraction(episode: TensorDictBase) -> torch.Tensor:
+    """[T]: the LiDAR coverage of each step as a percentage of the episode's final coverage (the x-axis of Fig. 4)."""
+    lidar = episode.get(keys.COVERAGE)[:, 1].double()
+    final = episode.get((keys.NEXT, keys.COVERAGE))[-1, 1].double()
+    return 100.0 * lidar / final.clamp(min=1.0)
