@@ -41,6 +41,13 @@ class Run:
         self.cfg, self.env_name, self.seed, self.logger = cfg, env_name, seed, logger
         self.dir = Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}"
         self.target = TargetPolicy()
+        self.timings: dict[str, float] = {}
+
+    def timed(self, name: str, compute):
+        started = time.perf_counter()
+        value = compute()
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - started
+        return value
 
     def env(self, max_steps: int | None = None) -> ExplorationEnv:
         e = self.cfg.env
@@ -96,12 +103,13 @@ class Run:
             return module.eval()
 
         m, b = cfg.model, cfg.baselines
+        scale = U.target_scale(train.get(keys.MC_RETURN)[:])
         return {
             "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_mc(v, train, training, seed, self.log("Ours"), "Ours (MC)")),
             "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed), lambda v: U.train_mc(v, train, training, seed, self.log("single"), "single network (MC)")),
             "IS": fitted("is", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_is(v, train, m, training, b, seed, self.log("IS"))),
-            "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
-            "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
+            "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed, scale), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
+            "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed, scale), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
         }
 
     def adapter(self, value) -> OnlineTDAdapter:
@@ -178,18 +186,19 @@ class Run:
     def run(self) -> dict:
         """All stages; returns this run's raw results."""
         started = time.perf_counter()
-        train, test = self.datasets()
-        models = self.models(train)
-        points = self.stage("decisions.pt", lambda: self.decisions(test))
-        predictions = self.stage("predictions.pt", lambda: self.predictions(models, test, points))
+        train, test = self.timed("data", self.datasets)
+        models = self.timed("training", lambda: self.models(train))
+        points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(test)))
+        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, test, points)))
         results = {
             "predictions": predictions,
-            "regret": self.stage("regret.json", lambda: self.regret(models, points, predictions)),
-            "closed_loop": self.stage("closed_loop.json", lambda: self.closed_loop(models)),
+            "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
+            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models))),
         }
         if self.cfg.ground_truth == "rollouts":
-            results["rollout_truth"] = self.stage("rollout_truth.json", lambda: self.rollout_truth(test))
-        results["seconds"] = time.perf_counter() - started
+            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(test)))
+        print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
+              + f"; {time.perf_counter() - started:.0f} s", flush=True)
         return results
 
 

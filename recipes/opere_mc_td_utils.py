@@ -27,7 +27,7 @@ from opere_rl.envs import ExplorationEnv, TargetPolicy, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy
 from opere_rl.envs.simulate import episode_seed
-from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode, set_output_scale
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, masked_log_probs, write_action_log_prob
 from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
@@ -92,13 +92,23 @@ def value_ensemble(model_cfg, members: int, seed: int) -> MinEnsembleValue:
         )
 
 
-def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True):
-    """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits)."""
+def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True, scale: tuple[float, float] | None = None):
+    """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits), outputs in ``scale`` units."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return candidate_score_module(
+        module = candidate_score_module(
             out_key, inputs=IMAGE_KEYS if images else (), hidden=model_cfg.hidden, pretrained=model_cfg.pretrained
         )
+    if scale is not None:
+        set_output_scale(module, *scale)
+    return module
+
+
+def target_scale(targets: torch.Tensor) -> tuple[float, float]:
+    """(mean, std) of regression targets, the output units every value and Q network is given
+    (:class:`~opere_rl.modules.OutputScale`); std floored at 1e-3."""
+    targets = targets.double()
+    return float(targets.mean()), max(float(targets.std()), 1e-3) if targets.numel() > 1 else 1.0
 
 
 def budget(train_cfg) -> OfflineTraining:
@@ -135,7 +145,8 @@ def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple,
 
 # ---- training --------------------------------------------------------------------------------
 def train_mc(value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str) -> MinEnsembleValue:
-    """Offline MC pre-training (every member on ``mc_return``)."""
+    """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units."""
+    set_output_scale(value, *target_scale(data.get(keys.MC_RETURN)[:]))
     train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=log, desc=name, progress=_PROGRESS["on"])
     return value.eval()
 
@@ -153,15 +164,17 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
     write_action_log_prob(behaviour, cloned)
     targets = ISValueLoss(value, gamma=cfg.gamma, clip=cfg.is_clip).targets(cloned)
     cloned.set("is_return", targets)
+    set_output_scale(value, *target_scale(targets))
     loss = MCValueLoss(value)
     loss.set_keys(mc_return="is_return")
     train_offline(loss, cloned, training, seed=seed, on_epoch=log, desc="IS", progress=_PROGRESS["on"])
     return value.eval()
 
 
-def fqe_loss(model_cfg, cfg, seed: int) -> FQELoss:
-    """FQE with a per-candidate Q network (same encoders as the value ensemble); its state dict is the checkpoint."""
-    return FQELoss(candidate_network(model_cfg, ACTION_VALUE, seed), gamma=cfg.gamma, tau=cfg.fqe_tau)
+def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> FQELoss:
+    """FQE with a per-candidate Q network (same encoders as the value ensemble, outputs in ``scale``
+    units: the MC returns'); its state dict is the checkpoint."""
+    return FQELoss(candidate_network(model_cfg, ACTION_VALUE, seed, scale=scale), gamma=cfg.gamma, tau=cfg.fqe_tau)
 
 
 def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log) -> FQELoss:
@@ -169,9 +182,10 @@ def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, se
     return loss.eval()
 
 
-def dice_loss(model_cfg, cfg, seed: int) -> DICELoss:
-    """DICE (``cfg.dice``: BestDICE by default) with per-candidate ν and ζ networks."""
-    nu = candidate_network(model_cfg, "nu", seed)
+def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> DICELoss:
+    """DICE (``cfg.dice``: BestDICE by default) with per-candidate ν (a Q function: outputs in ``scale``
+    units) and ζ (a density ratio around 1: unscaled) networks."""
+    nu = candidate_network(model_cfg, "nu", seed, scale=scale)
     zeta = candidate_network(model_cfg, "zeta", seed + 1)
     return DICELoss(nu, zeta, gamma=cfg.gamma, **DICE_VARIANTS[cfg.dice])
 

@@ -218,3 +218,16 @@ def test_objects_in_view_need_the_frustum_range_and_line_of_sight():
     assert objects_in_view(world, pose, objects, fov_rad=1.0, range_m=6.0).tolist() == [True, False, False, False, True, True]
     assert objects_in_view(world, pose, objects, fov_rad=1.0, range_m=2.5).tolist() == [True, False, False, False, False, False]
     assert objects_in_view(world, pose, np.zeros((0, 2)), fov_rad=1.0, range_m=6.0).shape == (0,)
+
+
+def test_cast_ranges_along_a_grid_line():
+    # A 7 x 5 m room (walls 0.2 m) with a pillar at x 3.3..3.9, y 1.0..1.6. Rays along cell
+    # boundaries (x = 1.5, y = 1.3 are grid lines) once took their wall's entry distance from a
+    # column they never crossed (2.901 instead of 2.3 straight down).
+    occupied = np.zeros((50, 70), dtype=bool)
+    occupied[:2], occupied[-2:], occupied[:, :2], occupied[:, -2:] = True, True, True, True
+    occupied[22:28, 30:36] = True
+    world = World.from_array(occupied, 0.1, origin=(0.3, -1.2))
+    ranges = cast_ranges(world, 1.5, 1.3, np.array([-np.pi / 2, np.pi / 2, np.pi, 0.0]), 20.0)
+    # down to y = -1.0, up to y = 3.6, left to x = 0.5, right to the pillar's face at x = 3.3
+    np.testing.assert_allclose(ranges, [2.3, 2.3, 1.0, 1.8], atol=1e-9)

@@ -216,6 +216,18 @@ class ExplorationEnv(gym.Env):
         return self._copy_observation()
 
     @property
+    def sensors(self) -> SensorState:
+        """The robot's side of the current state: its map (``sensors.mapper``) and pose (``sensors.pose``).
+        What a planner may know; mutating it changes the episode."""
+        return self._require_state()["sensors"]
+
+    @property
+    def observation(self) -> dict[str, np.ndarray]:
+        """A copy of the current observation (what the last ``reset``/``step`` returned)."""
+        self._require_state()
+        return self._copy_observation()
+
+    @property
     def messages(self) -> list[SensorMessage]:
         """The sensor messages of the last reset or step, in the order they were fed to the map."""
         return list(self._require_state()["messages"])

@@ -27,9 +27,10 @@ Objects are not drawn: the map keeps only the ids of detected objects.
 
 from __future__ import annotations
 
-import numpy as np
-
 from functools import cached_property
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from opere_rl import keys
 from opere_rl.envs.render import CameraModel, render_camera
@@ -38,6 +39,9 @@ from opere_rl.io.stream import Pose2D
 from opere_rl.mapping.frontiers import LocalView, local_view
 from opere_rl.mapping.grid import OccupancyGrid, wrap_angle
 from opere_rl.mapping.state import ExplorationMapper, map_image
+
+if TYPE_CHECKING:
+    from opere_rl.envs.exploration import ExplorationEnv
 
 __all__ = ["KnownMapWorld", "candidate_poses", "candidate_states", "env_candidate_states", "known_map_world"]
 
@@ -52,7 +56,8 @@ class KnownMapWorld(World):
     the clearance, a lower bound of the distance to the nearest non-free cell; 0 is a
     valid (trivial) bound, with which it traverses every cell up to the hit exactly
     and finds the same first non-free cell, so ranges and renders are a plain
-    World's. Built afresh at every decision, this world skips the distance
+    World's (up to rounding: a ray running exactly along a grid line may differ,
+    as it may between two plain Worlds whose origins differ). Built afresh at every decision, this world skips the distance
     transform the exact clearance needs, which costs more (≈ 10 ms on a
     400 × 700 window) than the exact traversal does (K = 8 renders, 32–64 columns).
     Do not use its clearance-based queries (:meth:`World.navigable` with a radius,
@@ -198,16 +203,16 @@ def _views(grid: OccupancyGrid, poses: np.ndarray, extent_m: float) -> list[Loca
     return views
 
 
-def env_candidate_states(env, observation: dict | None = None) -> dict[str, np.ndarray]:
+def env_candidate_states(env: ExplorationEnv, observation: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """:func:`candidate_states` for an :class:`~opere_rl.envs.exploration.ExplorationEnv`'s current state.
 
-    Reads the env's map and (full-precision) pose from its sensor state, its
-    camera model, and the candidates and mask of ``observation`` (default: the
-    env's current observation, as the last ``reset``/``step`` returned it).
+    Reads the env's map and (full-precision) pose from its sensor state
+    (``env.sensors``), its camera model, and the candidates and mask of
+    ``observation`` (default: ``env.observation``, what the last
+    ``reset``/``step`` returned).
     """
-    state = env._require_state()
-    sensors = state["sensors"]
-    observation = state["observation"] if observation is None else observation
+    sensors = env.sensors
+    observation = env.observation if observation is None else observation
     return candidate_states(
         sensors.mapper,
         sensors.pose,

@@ -109,7 +109,10 @@ def cast_ranges(world: World, x: float, y: float, heading: np.ndarray, range_max
         cells = traverse(a[0], a[1], b[0], b[1])
         first = _first_blocked(cells, fields.blocked.reshape(-1)[_flat(fields, cells.col, cells.row)])
         hit = cells.ray[first]
-        ranges[todo[hit]] = _entry_distance(start, d[:, hit], cells.row[first], cells.col[first]) * world.resolution
+        # Measured from this round's start a (on the ray, ``near`` cells out): from the origin, a ray
+        # along a grid line would take its slab entry from a column it never crossed.
+        entry = _entry_distance(a[:, hit], d[:, hit], cells.row[first], cells.col[first]) + near[hit]
+        ranges[todo[hit]] = entry * world.resolution
         along[todo] = far
         todo = todo[np.isinf(ranges[todo]) & (far < reach)]
         if not todo.size:
@@ -132,7 +135,7 @@ def _first_blocked(cells: RayCells, blocked: np.ndarray) -> np.ndarray:
 
 
 def _entry_distance(start: np.ndarray, unit: np.ndarray, row: np.ndarray, col: np.ndarray) -> np.ndarray:
-    """float64 [H]: cells from ``start`` (u, v) [2, 1] along ``unit`` [2, H] to where each ray enters
+    """float64 [H]: cells from ``start`` (u, v) [2, 1] or [2, H] along ``unit`` [2, H] to where each ray enters
     cell (row, col) [H] (slab method: the later of its entries into the cell's column and row), ≥ 0."""
     near_side = np.stack([col, row]) + (unit < 0)
     with np.errstate(divide="ignore", invalid="ignore"):

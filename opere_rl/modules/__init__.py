@@ -2,16 +2,18 @@
 
 from opere_rl.modules.candidates import CandidateScoreNet, candidate_score_module, squash_features
 from opere_rl.modules.encoders import MobileNetV3SmallEncoder, build_encoder, imagenet_checkpoint_path
-from opere_rl.modules.value import DualEncoderValueNet, MinEnsembleValue, eval_mode
+from opere_rl.modules.value import DualEncoderValueNet, MinEnsembleValue, OutputScale, eval_mode, set_output_scale
 
 __all__ = [
     "CandidateScoreNet",
     "DualEncoderValueNet",
     "MinEnsembleValue",
     "MobileNetV3SmallEncoder",
+    "OutputScale",
     "build_encoder",
     "candidate_score_module",
     "eval_mode",
     "imagenet_checkpoint_path",
+    "set_output_scale",
     "squash_features",
 ]

@@ -17,6 +17,7 @@ from torch import nn
 
 from opere_rl.keys import CANDIDATES, MAP_IMAGE, NUM_CANDIDATE_FEATURES, PIXELS
 from opere_rl.modules.encoders import Pretrained, build_encoder
+from opere_rl.modules.value import OutputScale
 
 
 def squash_features(candidates: torch.Tensor) -> torch.Tensor:
@@ -31,7 +32,8 @@ class CandidateScoreNet(nn.Module):
     (uint8 or float ``[..., 3, H, W]``), ``candidates`` float ``[..., K, F]``.
     Each image goes through its own encoder; the concatenated state features
     and each candidate's squashed features (:func:`squash_features`) go through
-    one MLP giving that candidate's score. With ``inputs=()`` the scores read
+    one MLP giving that candidate's score (through an :class:`~opere_rl.modules.value.OutputScale`,
+    identity unless set). With ``inputs=()`` the scores read
     the candidates only (a policy of the candidates' features, e.g. a cloned
     planner).
 
@@ -65,6 +67,7 @@ class CandidateScoreNet(nn.Module):
             nn.ReLU(),
             nn.Linear(hidden, 1),
         )
+        self.output = OutputScale()
 
     def forward(self, *args: torch.Tensor) -> torch.Tensor:
         *images, candidates = args
@@ -74,7 +77,7 @@ class CandidateScoreNet(nn.Module):
         if images:
             state = torch.cat([enc(img) for enc, img in zip(self.encoders, images)], dim=-1)
             features = torch.cat([state.unsqueeze(-2).expand(*features.shape[:-1], state.shape[-1]), features], dim=-1)
-        return self.head(features).squeeze(-1)
+        return self.output(self.head(features)).squeeze(-1)
 
 
 def candidate_score_module(

@@ -86,12 +86,13 @@ class DualEncoderValueNet(nn.Module):
         )
         features = sum(e.out_features for e in self.encoders)
         self.head = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.output = OutputScale()
 
     def forward(self, *images: torch.Tensor) -> torch.Tensor:
         if len(images) != len(self.inputs):
             raise TypeError(f"expected {len(self.inputs)} images {self.inputs}, got {len(images)}")
         features = torch.cat([enc(img) for enc, img in zip(self.encoders, images)], dim=-1)
-        return self.head(features)
+        return self.output(self.head(features))
 
     def reset_parameters(self) -> None:
         """Fresh random head; fresh encoders too unless they hold pretrained weights."""
@@ -100,6 +101,40 @@ class DualEncoderValueNet(nn.Module):
                 layer.reset_parameters()
         if not self.pretrained:
             _init_like_torchvision(self.encoders)
+
+
+class OutputScale(nn.Module):
+    """``y = shift + scale · x``: a network's output in the units of its targets.
+
+    Regressing returns of tens or hundreds with a freshly initialised head
+    (outputs near 0) spends most of a short training budget on the output
+    level; setting ``shift`` and ``scale`` to the targets' mean and std
+    (:meth:`set`, buffers saved with the weights) lets the head learn a
+    standardised target instead. Identity by default.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("shift", torch.zeros(()))
+        self.register_buffer("scale", torch.ones(()))
+
+    def set(self, shift: float, scale: float) -> None:
+        if not scale > 0:
+            raise ValueError(f"scale must be positive, got {scale}")
+        self.shift.fill_(float(shift))
+        self.scale.fill_(float(scale))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.shift + self.scale * x
+
+
+def set_output_scale(module: nn.Module, shift: float, scale: float) -> None:
+    """Set every :class:`OutputScale` inside ``module`` (all members of an ensemble) to ``shift``, ``scale``."""
+    found = [m for m in module.modules() if isinstance(m, OutputScale)]
+    if not found:
+        raise ValueError(f"{type(module).__name__} has no OutputScale")
+    for m in found:
+        m.set(shift, scale)
 
 
 def _reinitialise(module: nn.Module) -> None:
