@@ -57,7 +57,10 @@ def _save(fig, path: Path) -> None:
 
 
 def value_figure(traces: Mapping[str, ValueTrace], path: str | os.PathLike) -> Path:
-    """Fig. 4: per environment, the true value and each method's prediction over exploration %."""
+    """Fig. 4: per environment, the true value and each method's prediction over exploration %.
+
+    The value axis spans the truth's range with a margin: a prediction far off that scale
+    (an unstable baseline) is cut at the panel's edge instead of flattening the rest."""
     plt = _pyplot()
     names = list(traces)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
@@ -68,6 +71,9 @@ def value_figure(traces: Mapping[str, ValueTrace], path: str | os.PathLike) -> P
         for method, values in trace.predictions.items():
             ax.plot(trace.x, values, color=METHOD_COLOURS.get(method), lw=1.2, label=method)
         ax.plot(trace.x, trace.truth, color=METHOD_COLOURS["true"], lw=2, ls="--", label="true (MC return)")
+        low, high = float(np.min(trace.truth)), float(np.max(trace.truth))
+        margin = 0.6 * max(high - low, 1e-6)
+        ax.set_ylim(low - margin, high + margin)  # predictions far off the truth's scale leave the panel
         ax.set_title(name)
         ax.set_xlabel("exploration (%)")
         ax.grid(alpha=0.3)

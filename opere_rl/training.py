@@ -5,6 +5,12 @@ entries (their sum is minimised); ``after_step`` runs after every optimiser
 step (e.g. :meth:`~opere_rl.objectives.FQELoss.update_target`). Batches are
 drawn under a generator seeded by ``seed``, so a run is a function of its seed
 on a given machine.
+
+After training, every BatchNorm's running statistics are recomputed over the
+training data ("precise BN", :func:`recalibrate_batchnorm`): MobileNetV3's
+BatchNorm layers average with momentum 0.01, so after a short training their
+running statistics still mix in the activations of much earlier weights and
+eval-mode predictions come out nearly constant.
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ class OfflineTraining:
         lr: Adam's learning rate.
         weight_decay: Adam's weight decay.
         max_grad_norm: clip the gradient norm to this where given.
+        precise_bn: recompute BatchNorm statistics over the data after training.
+        precise_bn_batch_size: batch size of that pass (large batches: better variance estimates).
     """
 
     epochs: int = 5
@@ -36,6 +44,8 @@ class OfflineTraining:
     lr: float = 1e-4
     weight_decay: float = 0.0
     max_grad_norm: float | None = None
+    precise_bn: bool = True
+    precise_bn_batch_size: int = 256
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
@@ -46,6 +56,63 @@ def batches_per_epoch(n: int, batch_size: int) -> int:
     """Minibatches of one epoch over ``n`` steps (a trailing batch of one step is dropped)."""
     full, rest = divmod(n, batch_size)
     return full + (rest > 1)
+
+
+def loss_networks(loss: nn.Module) -> list[tuple[nn.Module, TensorDictBase | None]]:
+    """A loss's networks with the functional parameters it runs them with (None: their own).
+
+    TorchRL's ``convert_to_functional`` keeps each ``<name>_network`` outside the
+    loss's submodules and its parameters and buffers in ``<name>_network_params``.
+    """
+    found = []
+    for name, value in vars(loss).items():
+        if name.endswith("_network") and isinstance(value, nn.Module):
+            found.append((value, getattr(loss, f"{name}_params", None)))
+    return found
+
+
+def recalibrate_batchnorm(module: nn.Module, data: TensorDictBase, in_keys: list, *, batch_size: int, seed: int) -> None:
+    """Re-estimate every BatchNorm's running statistics over ``data`` under the current weights.
+
+    One pass in train mode, without gradients, over shuffled batches of
+    ``data``'s ``in_keys`` with a cumulative average (``momentum=None``);
+    the module is left in eval mode. No-op without BatchNorm.
+    """
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not norms:
+        return
+    momenta = [m.momentum for m in norms]
+    for norm in norms:
+        norm.reset_running_stats()
+        norm.momentum = None
+    order = torch.randperm(data.shape[0], generator=torch.Generator().manual_seed(seed))
+    module.train()
+    with torch.no_grad():
+        for start in range(0, data.shape[0], batch_size):
+            batch = order[start : start + batch_size]
+            if batch.numel() > 1:  # BatchNorm cannot normalise a batch of one
+                module(data[batch].select(*in_keys))
+    for norm, momentum in zip(norms, momenta):
+        norm.momentum = momentum
+    module.eval()
+
+
+def _recalibrate_loss(loss: nn.Module, data: TensorDictBase, batch_size: int, seed: int) -> None:
+    for network, params in loss_networks(loss):
+        in_keys = list(getattr(network, "in_keys", []))
+        if params is None:
+            recalibrate_batchnorm(network, data, in_keys, batch_size=batch_size, seed=seed)
+            continue
+        with params.to_module(network):  # BatchNorm updates land in the loss's own buffers
+            recalibrate_batchnorm(network, data, in_keys, batch_size=batch_size, seed=seed)
+
+
+def set_mode(loss: nn.Module, training: bool) -> None:
+    """Train or eval mode for a loss and its networks: TorchRL's ``convert_to_functional`` keeps a
+    loss's ``<name>_network`` modules outside its submodules, so ``loss.train()`` alone misses them."""
+    loss.train(training)
+    for network, _ in loss_networks(loss):
+        network.train(training)
 
 
 def train_offline(
@@ -73,7 +140,8 @@ def train_offline(
         desc: the progress bar's label.
 
     Returns:
-        per epoch, the mean of each scalar entry of the loss's output.
+        per epoch, the mean of each scalar entry of the loss's output. The loss and its
+        networks are left in eval mode.
     """
     n = data.shape[0]
     if n < 2:
@@ -84,7 +152,7 @@ def train_offline(
     generator = torch.Generator().manual_seed(int(seed))
     per_epoch = batches_per_epoch(n, batch_size)
     history: list[dict[str, float]] = []
-    loss.train()
+    set_mode(loss, True)
     with tqdm(total=training.epochs * per_epoch, desc=desc, unit="batch", disable=not progress, leave=False) as bar:
         for epoch in range(training.epochs):
             order = torch.randperm(n, generator=generator)
@@ -108,5 +176,7 @@ def train_offline(
             history.append({k: v / per_epoch for k, v in sums.items()})
             if on_epoch is not None:
                 on_epoch(epoch, history[-1])
-    loss.eval()
+    if training.precise_bn:
+        _recalibrate_loss(loss, data, training.precise_bn_batch_size, seed)
+    set_mode(loss, False)
     return history

@@ -13,14 +13,17 @@ and coverage in closed loop. Writes results.json, results.md, figures/, logs/
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
+from tqdm.auto import tqdm
 
 import opere_mc_td_utils as U
 from opere_mc_td_report import METHODS, aggregate, figures, write_report
@@ -208,8 +211,8 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"unknown environments {sorted(unknown)}: choose from corridor, room, mine, cave", "envs")
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
-    if cfg.num_seeds < 1 or cfg.data.train_episodes < 1 or cfg.data.test_episodes < 1:
-        raise OpereError("num_seeds, data.train_episodes and data.test_episodes must be >= 1", "config")
+    if min(cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.test_episodes) < 1:
+        raise OpereError("num_seeds, workers, threads, data.train_episodes and data.test_episodes must be >= 1", "config")
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)
@@ -224,21 +227,40 @@ def main(cfg: DictConfig) -> None:
         sys.exit(1)
 
 
-def pipeline(cfg: DictConfig) -> None:
-    started = time.perf_counter()
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
-    check_config(cfg)
+def run_one(config: dict, env_name: str, seed: int) -> dict:
+    """One (environment, seed) run, in this process or a worker: its raw results."""
+    cfg = OmegaConf.create(config)
     torch.set_num_threads(cfg.threads)
     U.set_progress(cfg.progress)
-    out = Path(cfg.output_dir)
-    logger = CSVLogger(exp_name="logs", log_dir=str(out))
-    raw: dict[str, list[dict]] = {}
-    for env_name in cfg.envs:
-        raw[env_name] = []
-        for i in range(cfg.num_seeds):
-            seed = cfg.seed + i
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    logger = CSVLogger(exp_name="logs", log_dir=str(Path(cfg.output_dir)))
+    return Run(cfg, env_name, seed, logger).run()
+
+
+def run_all(cfg: DictConfig) -> dict[str, list[dict]]:
+    """Every (environment, seed) run, over ``cfg.workers`` processes; results in config order."""
+    jobs = [(env_name, cfg.seed + i) for env_name in cfg.envs for i in range(cfg.num_seeds)]
+    config = OmegaConf.to_container(cfg, resolve=True)
+    done: dict[tuple[str, int], dict] = {}
+    if cfg.workers == 1:
+        for env_name, seed in jobs:
             print(f"[{env_name} seed {seed}]", flush=True)
-            raw[env_name].append(Run(cfg, env_name, seed, logger).run())
+            done[env_name, seed] = run_one(config, env_name, seed)
+    else:  # workers are quiet but for their one-line summaries; one bar over the runs here
+        config["progress"] = False
+        with ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(run_one, config, env_name, seed): (env_name, seed) for env_name, seed in jobs}
+            for future in tqdm(as_completed(futures), total=len(jobs), desc="runs", unit="run", disable=not cfg.progress):
+                done[futures[future]] = future.result()
+    return {env_name: [done[env_name, cfg.seed + i] for i in range(cfg.num_seeds)] for env_name in cfg.envs}
+
+
+def pipeline(cfg: DictConfig) -> None:
+    started = time.perf_counter()
+    check_config(cfg)
+    U.set_progress(cfg.progress)
+    out = Path(cfg.output_dir)
+    raw = run_all(cfg)
     results = aggregate(raw, cfg)
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
     figures(raw, cfg, out / "figures")

@@ -7,7 +7,8 @@ defaults:
 envs: [corridor, room, mine, cave]
 seed: 0              # base seed: run i uses seed + i
 num_seeds: 2         # tables give [mean, std] over these runs
-threads: 2           # torch CPU threads for training (online steps run on one)
+workers: 2           # (environment, seed) runs in parallel processes
+threads: 1           # torch CPU threads per run (online steps always run on one)
 output_dir: outputs/opere_mc_td/${now:%Y-%m-%d_%H-%M-%S}
 ground_truth: episode  # episode: per-state MC return of the test episode (the paper's); rollouts: also rollout values
 progress: true
@@ -29,12 +30,12 @@ model:
   pretrained: false  # true: torchvision ImageNet weights from the local torch cache
 
 train:
-  epochs: 4
+  epochs: 6
   batch_size: 32
   lr: 1.0e-3
 
 online:
-  lr: 1.0e-4
+  lr: 1.0e-5         # Adam; larger rates made the adapted values drift (measured on corridor: 1e-4, 3e-5, 1e-5)
   updates_per_step: 1
 
 baselines:
@@ -46,9 +47,9 @@ baselines:
   dice: bestdice
 
 regret:
-  per_episode: 3     # evenly spaced branching steps examined per test episode
+  per_episode: 2     # evenly spaced branching steps examined per test episode
   rollouts: 2        # expert: rollouts of the target policy per candidate
-  horizon: 30        # expert: steps per rollout
+  horizon: 20        # expert: steps per rollout
   min_margin: 0.05   # keep decisions where the expert's best beats the runner-up by this fraction
   gamma: ${data.gamma}
   processes: 1

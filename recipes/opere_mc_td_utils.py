@@ -23,13 +23,13 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from opere_rl import keys
-from opere_rl.envs import ExplorationEnv, TargetPolicy, expert_choice
+from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode, set_output_scale
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
-from opere_rl.objectives.bc import LOGITS, masked_log_probs, write_action_log_prob
+from opere_rl.objectives.bc import LOGITS, write_action_log_prob
 from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.training import OfflineTraining, train_offline

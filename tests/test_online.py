@@ -119,7 +119,11 @@ def test_fused_step_matches_unfused(updates_per_step: int) -> None:
     assert OnlineTDAdapter(offline).fused and not OnlineTDAdapter(offline, train_mode=True).fused  # the defaults
     for i in range(4):
         step = mobilenet_transition(32, terminated=i == 3, seed=i)
+        before = fused.module.member_values(step.reshape(1).copy()).detach().reshape(-1) if i == 0 else None
         torch.testing.assert_close(fused.step(step), unfused.step(step), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(fused.last_members, unfused.last_members, rtol=1e-4, atol=1e-5)
+        if before is not None:  # the members' predictions before the update, whose minimum step returned
+            torch.testing.assert_close(fused.last_members, before, rtol=1e-4, atol=1e-5)
     for a, b in zip(fused.module.state_dict().values(), unfused.module.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     assert all(torch.equal(a, b) for a, b in zip(fused.module.buffers(), offline.buffers()))  # eval mode: stats untouched

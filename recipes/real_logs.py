@@ -1,0 +1,389 @@
+"""OPERE on real robot logs: offline Monte-Carlo training, online TD(0) adaptation
+on held-out episodes, scored against their Monte-Carlo returns.
+
+    python recipes/real_logs.py [LOG ...] [--out DIR] [--episode-steps 120]
+        [--test-fraction 0.2] [--seed 0] [--epochs 3] [--map-size 32] ...
+
+Each log (ROS 2 MCAP or CARMEN ``.clf[.bz2]``; default: the radish logs in
+``../shared/data/radish/*.clf.bz2``) is one long run. The reader cuts it into
+consecutive episodes of ``--episode-steps`` decision steps (at ``--rate`` Hz),
+each starting with an empty map, and drops the shorter leftovers (the log's
+tail, pieces cut off by a sensor gap); Monte-Carlo returns (``--gamma``) are
+computed per episode. The last ``--test-fraction`` of each log's episodes are
+held out; the min-ensemble value module (MobileNetV3-Small encoders; map image
+only where a log has no camera, as the radish logs have none) is trained by MC
+regression on the other episodes of all logs together, then, on every held-out
+episode, a copy is adapted by TD(0) from the offline weights as the episode
+streams in. Ours w/o TD is the offline module, Ours w/ TD the adapted copy's
+prediction at each step before its update.
+
+The defaults fit the four radish logs into about 3 minutes on a 2-core CPU:
+32-pixel map images, 3 epochs, one torch thread (on a shared 2-core machine a
+second thread made training many times slower, not faster). After training,
+the BatchNorm statistics are recomputed over the training steps: MobileNetV3's
+slow running averages otherwise leave the eval-mode predictions nearly
+constant. ``--td-lr`` is 1e-5: at 1e-4, one Adam step per transition with
+gamma = 1 made the adapted values drift up through each episode.
+
+Writes to ``--out`` (default ``outputs/real_logs/<date-time>``; built in a
+temporary folder beside it and moved into place when complete):
+
+- ``results.json``: config, per log and overall NRMSE and R² w/ and w/o TD,
+  episodes and steps used for training and testing, seconds per stage;
+  ``results.md``: the table; ``config.json``: the settings.
+- ``predictions.csv``: every held-out step's stamp, MC return and predictions.
+- ``figures/value_<log>.png``: predictions and ensemble spread against the MC
+  return over the held-out steps.
+- ``logs/<log>_value.mcap``: a copy of each log (a CARMEN log as its MCAP
+  conversion) with every original message and a JSON channel
+  ``/exploration/value`` (one message per held-out step at its log time:
+  value, members, std, offline_value, mc_return), for Foxglove's timeline.
+- ``value_offline.pt``: the offline module; ``metrics/``: training losses
+  (TorchRL's CSV logger).
+
+Bad input (a missing or foreign file, no logs found, too few episodes to hold
+one out) prints one line ``real_logs: error: ...``, exits with status 2 and
+writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import torch
+from tensordict import TensorDict
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm.auto import tqdm
+
+from opere_rl import keys
+from opere_rl.errors import OpereError
+from opere_rl.io.trajectories import ReadReport
+from opere_rl.modules import MinEnsembleValue, set_output_scale
+from opere_rl.objectives import MCValueLoss
+from opere_rl.online import OnlineTDAdapter
+from opere_rl.training import OfflineTraining, train_offline
+
+from real_logs_utils import (
+    LogFile,
+    Predictions,
+    ReadSettings,
+    annotate_mcap,
+    as_mcap,
+    check_logs,
+    default_logs,
+    held_out_count,
+    make_value_module,
+    offline_predictions,
+    online_predictions,
+    output_folder,
+    plot_values,
+    prediction_rows,
+    read_episodes,
+    results_markdown,
+    scores,
+    value_records,
+    write_predictions_csv,
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The recipe's settings (``--flags``); ``logs`` empty: the default radish logs."""
+
+    logs: tuple[str, ...] = ()
+    episode_steps: int = 120
+    test_fraction: float = 0.2
+    seed: int = 0
+    rate_hz: float = 2.0
+    map_size: int = 32
+    max_gap_s: float = 5.0
+    gamma: float = 1.0
+    epochs: int = 3
+    batch_size: int = 64
+    lr: float = 1e-3
+    td_lr: float = 1e-5
+    hidden: int = 128
+    members: int = 2
+    threads: int = 1
+
+    @property
+    def read_settings(self) -> ReadSettings:
+        return ReadSettings(self.rate_hz, self.episode_steps, self.map_size, self.max_gap_s)
+
+
+@dataclass
+class LogData:
+    """One log read and split: its training and held-out episodes (each with ``stamp`` and ``mc_return``)."""
+
+    log: LogFile
+    mcap: Path  # the MCAP file read and copied (the log itself or its conversion)
+    train: list[TensorDict]
+    test: list[TensorDict]
+    report: ReadReport
+    seconds: float
+
+    @property
+    def camera(self) -> bool:
+        return keys.PIXELS in self.test[0].keys()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` intra-op threads, then restore torch's count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def load_logs(config: Config, logs: Sequence[LogFile], sources: Path, progress: bool) -> list[LogData]:
+    """Read every log into whole episodes and split off its last episodes (OpereError: too few to split)."""
+    loaded = []
+    for log in tqdm(logs, desc="logs", unit="log", disable=not progress, leave=False):
+        start = time.perf_counter()
+        mcap = as_mcap(log, sources, progress)
+        episodes, report = read_episodes(mcap, config.read_settings, config.gamma, progress=progress, desc=log.name)
+        test = held_out_count(len(episodes), config.test_fraction, log, config.read_settings)
+        loaded.append(LogData(log, mcap, episodes[:-test], episodes[-test:], report, time.perf_counter() - start))
+    return loaded
+
+
+def state_keys(data: Sequence[LogData]) -> tuple[str, ...]:
+    """Camera and map images where every log has a camera, else the map image alone."""
+    return (keys.PIXELS, keys.MAP_IMAGE) if all(d.camera for d in data) else (keys.MAP_IMAGE,)
+
+
+def train(
+    config: Config, data: Sequence[LogData], in_keys: Sequence[str], work: Path, progress: bool
+) -> tuple[MinEnsembleValue, list[dict[str, float]]]:
+    """The offline module, MC-trained on the training episodes of every log, and its per-epoch losses.
+
+    Its outputs are in the units of the training returns (mean and std,
+    :class:`~opere_rl.modules.OutputScale`); ``train_offline`` then recomputes its BatchNorm statistics
+    over those steps (precise BN: without it the eval-mode predictions are nearly constant after a
+    short training). The losses also go to
+    ``work/metrics`` (TorchRL's CSV logger), the module to ``work/value_offline.pt``.
+    """
+    module = make_value_module(in_keys, config.hidden, config.members, config.seed)
+    steps = torch.cat([e.select(*in_keys, keys.MC_RETURN) for d in data for e in d.train])
+    returns = steps[keys.MC_RETURN].double()
+    set_output_scale(module, float(returns.mean()), max(float(returns.std()), 1e-3))
+    logger = CSVLogger("metrics", log_dir=str(work))
+
+    def log_epoch(epoch: int, means: dict[str, float]) -> None:
+        for name, value in means.items():
+            logger.log_scalar(f"train/{name}", value, step=epoch + 1)
+
+    training = OfflineTraining(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr)
+    history = train_offline(MCValueLoss(module), steps, training, seed=config.seed, on_epoch=log_epoch, progress=progress)
+    checkpoint = {"in_keys": list(in_keys), "hidden": config.hidden, "members": config.members, "state_dict": module.state_dict()}
+    torch.save(checkpoint, work / "value_offline.pt")
+    return module, history
+
+
+@dataclass(frozen=True)
+class LogOutcome:
+    """One log's evaluation: its ``results.json`` entry, the held-out MC returns [T] and predictions, the CSV rows."""
+
+    entry: dict
+    truth: torch.Tensor
+    online: Predictions
+    offline: Predictions
+    rows: list[dict]
+
+
+def predict(config: Config, module: MinEnsembleValue, data: LogData, progress: bool) -> tuple[list[Predictions], list[Predictions], int]:
+    """Per held-out episode, the offline predictions and the online TD(0) ones; and the TD updates skipped."""
+    offline = [offline_predictions(module, episode) for episode in data.test]
+    adapter = OnlineTDAdapter(module, lr=config.td_lr, gamma=config.gamma)
+    online, skipped = [], 0
+    total = sum(e.shape[0] for e in data.test)
+    bar = tqdm(total=total, desc=f"online TD(0) {data.log.name}", unit="step", disable=not progress, leave=False)
+    with torch_threads(1), bar:
+        for episode in data.test:
+            online.append(online_predictions(adapter, episode, bar))
+            skipped += adapter.skipped
+    return offline, online, skipped
+
+
+def evaluate_log(config: Config, module: MinEnsembleValue, data: LogData, work: Path, progress: bool) -> LogOutcome:
+    """Predict one log's held-out steps w/ and w/o TD, score them, and write its figure and annotated copy."""
+    start = time.perf_counter()
+    offline, online, skipped = predict(config, module, data, progress)
+    predicted = time.perf_counter()
+    truth, with_td, without_td = mc_truth(data.test), Predictions.cat(online), Predictions.cat(offline)
+    name = data.log.name
+    entry = {
+        "source": str(data.log.path),
+        "format": "carmen" if data.log.carmen else "mcap",
+        "camera": data.camera,
+        "raw_odometry": data.log.carmen,
+        "episodes": {"train": len(data.train), "test": len(data.test),
+                     "test_ids": [int(e[keys.EPISODE][0]) for e in data.test]},
+        "steps": {"read": data.report.steps, "train": sum(e.shape[0] for e in data.train),
+                  "test": int(truth.shape[0])},
+        "with_td": scores(with_td.value, truth),
+        "without_td": scores(without_td.value, truth),
+        "td_skipped_updates": skipped,
+        "figure": f"figures/value_{name}.png",
+        "annotated_log": f"logs/{name}_value.mcap",
+    }
+    records = value_records(data.test, online, offline)
+    counts = annotate_mcap(data.mcap, work / entry["annotated_log"], records, progress=progress, desc=name)
+    entry["annotated_messages"] = dict(sorted(counts.items()))
+    plot_values(work / entry["figure"], name, data.test, with_td, without_td, entry, data.log.carmen)
+    entry["seconds"] = {"read": data.seconds, "online": predicted - start, "write": time.perf_counter() - predicted}
+    rows = list(prediction_rows(name, data.test, online, offline))
+    return LogOutcome(entry, truth, with_td, without_td, rows)
+
+
+def mc_truth(episodes: Sequence[TensorDict]) -> torch.Tensor:
+    """float32 [T]: the MC returns of the steps of ``episodes``, in order."""
+    return torch.cat([e[keys.MC_RETURN][:, 0] for e in episodes])
+
+
+def overall(outcomes: Sequence[LogOutcome]) -> dict:
+    """Scores over the held-out steps of all logs together, and the episode and step totals."""
+    truth = torch.cat([o.truth for o in outcomes])
+    entries = [o.entry for o in outcomes]
+    return {
+        "episodes": {k: sum(e["episodes"][k] for e in entries) for k in ("train", "test")},
+        "steps": {k: sum(e["steps"][k] for e in entries) for k in ("read", "train", "test")},
+        "with_td": scores(torch.cat([o.online.value for o in outcomes]), truth),
+        "without_td": scores(torch.cat([o.offline.value for o in outcomes]), truth),
+    }
+
+
+def write_results(work: Path, config: Config, results: dict, outcomes: Sequence[LogOutcome]) -> None:
+    """``config.json``, ``results.json``, ``results.md`` and ``predictions.csv``."""
+    (work / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
+    (work / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (work / "results.md").write_text(results_markdown(results))
+    write_predictions_csv(work / "predictions.csv", [row for o in outcomes for row in o.rows])
+
+
+def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = True) -> dict:
+    """The whole recipe, its outputs written to ``out``; returns what ``results.json`` holds."""
+    start = time.perf_counter()
+    logs = check_logs(config.logs or default_logs())
+    with torch_threads(config.threads), output_folder(out, overwrite) as work:
+        with tempfile.TemporaryDirectory(prefix=".sources.", dir=work) as sources:  # CARMEN logs as MCAP
+            data = load_logs(config, logs, Path(sources), progress)
+            read = time.perf_counter()
+            in_keys = state_keys(data)
+            module, history = train(config, data, in_keys, work, progress)
+            trained = time.perf_counter()
+            (work / "figures").mkdir()
+            (work / "logs").mkdir()
+            outcomes = [evaluate_log(config, module, d, work, progress) for d in data]
+        results = {
+            "config": asdict(config),
+            "state_keys": list(in_keys),
+            "train_history": history,
+            "logs": {d.log.name: o.entry for d, o in zip(data, outcomes)},
+            "overall": overall(outcomes),
+        }
+        results["overall"]["seconds"] = {
+            "read": read - start, "train": trained - read, "evaluate": time.perf_counter() - trained,
+            "total": time.perf_counter() - start,
+        }
+        write_results(work, config, results, outcomes)
+    return results
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def _batch_size(text: str) -> int:
+    value = int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be at least 2 (BatchNorm trains on batches), got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _discount(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    defaults = Config()
+    parser = argparse.ArgumentParser(prog="real_logs", description=__doc__.split("\n\n")[0])
+    parser.add_argument("logs", nargs="*", help="MCAP files or CARMEN logs (default: ../shared/data/radish/*.clf.bz2)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default outputs/real_logs/<date-time>)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    options = (
+        ("--episode-steps", "episode_steps", _positive_int, "decision steps per episode"),
+        ("--test-fraction", "test_fraction", _fraction, "fraction of each log's last episodes held out"),
+        ("--seed", "seed", int, "seeds the initialisation and the batch order"),
+        ("--rate", "rate_hz", _positive_float, "decision rate (Hz)"),
+        ("--map-size", "map_size", _positive_int, "map image side (pixels)"),
+        ("--max-gap", "max_gap_s", _positive_float, "seconds of sensor silence that cut an episode"),
+        ("--gamma", "gamma", _discount, "discount of the MC returns and the TD(0) target"),
+        ("--epochs", "epochs", _positive_int, "offline MC training epochs"),
+        ("--batch-size", "batch_size", _batch_size, "offline minibatch size"),
+        ("--lr", "lr", _positive_float, "offline Adam learning rate"),
+        ("--td-lr", "td_lr", _positive_float, "online TD(0) Adam learning rate"),
+        ("--hidden", "hidden", _positive_int, "hidden width of each member's MLP head"),
+        ("--members", "members", _positive_int, "ensemble members"),
+        ("--threads", "threads", _positive_int, "torch threads for reading and training (online TD runs on 1)"),
+    )
+    for flag, field, kind, help_text in options:
+        default = getattr(defaults, field)
+        parser.add_argument(flag, dest=field, type=kind, default=default, help=f"{help_text} (default {default})")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; 0 on success, 2 on bad input (one line on stderr), 1 when interrupted."""
+    args = build_parser().parse_args(argv)
+    out = args.out or Path("outputs/real_logs") / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    fields = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__}
+    try:
+        config = Config(**{**fields, "logs": tuple(args.logs)})
+        results = run(config, out, overwrite=args.overwrite, progress=not args.quiet)
+    except OpereError as error:
+        print(f"real_logs: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("real_logs: interrupted; nothing was written", file=sys.stderr)
+        return 1
+    print(results_markdown(results), end="")
+    print(f"wrote {out} in {results['overall']['seconds']['total']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

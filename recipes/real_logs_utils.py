@@ -1,0 +1,456 @@
+"""Helpers of ``recipes/real_logs.py``: logs → fixed-length episodes, the value
+module, offline and online predictions, scores, and the outputs (table, figures,
+annotated MCAP copies).
+
+Every episode here is a flat TensorDict ``[T]`` in the key contract
+(:mod:`opere_rl.keys`) with ``stamp`` float64 [] (log time, s) and
+``mc_return`` float32 [1] added.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from opere_rl import keys
+from opere_rl.errors import OpereError
+from opere_rl.io.carmen import is_carmen
+from opere_rl.io.convert import carmen_to_mcap
+from opere_rl.io.logs import iter_log_episodes
+from opere_rl.io.mcap import list_topics, stamp_to_ns
+from opere_rl.io.trajectories import ReadReport
+from opere_rl.metrics import nrmse, r2_score
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
+from opere_rl.online import OnlineTDAdapter
+from opere_rl.online.streams import trajectory_transitions
+from opere_rl.rewards import mc_returns
+
+#: The real CARMEN logs beside the checkout (``../shared/data/radish``; ``OPERE_SHARED_DATA`` moves it).
+DEFAULT_LOG_DIR = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "radish"
+DEFAULT_LOG_GLOB = "*.clf.bz2"
+LOG_SUFFIXES = (".clf.bz2", ".clf", ".mcap")
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+VALUE_TOPIC = "/exploration/value"
+VALUE_SCHEMA_NAME = "opere_rl/ExplorationValue"
+VALUE_SCHEMA = {
+    "title": VALUE_SCHEMA_NAME,
+    "description": "The state value (expected coverage reward still to come in the episode) predicted at a "
+    "decision step: the min-ensemble after online TD(0) adaptation (value), its members and their spread, "
+    "the offline (MC-trained, no TD) estimate, and the Monte-Carlo return it is scored against",
+    "type": "object",
+    "properties": {
+        "stamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            "required": ["sec", "nsec"],
+        },
+        "episode": {"type": "integer"},
+        "step": {"type": "integer"},
+        "value": {"type": "number"},
+        "members": {"type": "array", "items": {"type": "number"}},
+        "std": {"type": "number"},
+        "offline_value": {"type": "number"},
+        "mc_return": {"type": "number"},
+    },
+    "required": ["stamp", "episode", "step", "value", "members", "std", "offline_value", "mc_return"],
+}
+
+
+# ---------------------------------------------------------------------------
+# Logs
+
+
+@dataclass(frozen=True)
+class LogFile:
+    """A log given on the command line: its path, a short unique name, and whether it is CARMEN (else MCAP)."""
+
+    path: Path
+    name: str
+    carmen: bool
+
+
+def default_logs() -> list[Path]:
+    """The radish logs beside the checkout; OpereError when there are none."""
+    logs = sorted(DEFAULT_LOG_DIR.glob(DEFAULT_LOG_GLOB))
+    if not logs:
+        raise OpereError(f"no logs given and no {DEFAULT_LOG_GLOB} logs found there", DEFAULT_LOG_DIR)
+    return logs
+
+
+def log_name(path: Path) -> str:
+    """``intel.clf.bz2`` → ``intel``: the file name without its log suffix."""
+    name = path.name
+    for suffix in LOG_SUFFIXES:
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return name[: -len(suffix)]
+    return path.stem
+
+
+def check_logs(paths: Sequence[str | os.PathLike]) -> list[LogFile]:
+    """Each path checked to be a readable CARMEN log or MCAP file, named uniquely (``a``, ``a-2``, ...).
+
+    Raises:
+        OpereError: a path is missing, a folder, or neither kind of log (an MCAP
+            file's own damage is reported by :func:`~opere_rl.io.mcap.list_topics`).
+    """
+    logs, seen = [], Counter()
+    for path in map(Path, paths):
+        if not path.exists():
+            raise OpereError("no such file", path)
+        if path.is_dir():
+            raise OpereError("is a folder, not a log file", path)
+        carmen = is_carmen(path)
+        if not carmen:
+            with open(path, "rb") as file:
+                if file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                    raise OpereError("neither a CARMEN log nor an MCAP file", path)
+            list_topics(path)
+        name = log_name(path)
+        seen[name] += 1
+        logs.append(LogFile(path, name if seen[name] == 1 else f"{name}-{seen[name]}", carmen))
+    return logs
+
+
+def as_mcap(log: LogFile, folder: Path, progress: bool) -> Path:
+    """The log as an MCAP file: itself, or (CARMEN) its conversion written into ``folder``."""
+    if not log.carmen:
+        return log.path
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / f"{log.name}.mcap"
+    with tqdm(desc=f"convert {log.name}", unit="msg", disable=not progress, leave=False) as bar:
+        carmen_to_mcap(log.path, target, on_message=lambda _: bar.update())
+    return target
+
+
+@dataclass(frozen=True)
+class ReadSettings:
+    """How a log becomes decision steps and episodes (TrajectoryOptions / MappingOptions fields)."""
+
+    rate_hz: float
+    episode_steps: int
+    map_size: int
+    max_gap_s: float
+
+    def options(self) -> dict:
+        """Keyword options of :func:`~opere_rl.io.iter_log_episodes`."""
+        return {
+            "rate_hz": self.rate_hz,
+            "episode_steps": self.episode_steps,
+            "map_size": self.map_size,
+            "max_gap_s": self.max_gap_s,
+            "stamps": True,
+        }
+
+
+def read_episodes(path: Path, settings: ReadSettings, gamma: float, *, progress: bool, desc: str) -> tuple[list[TensorDict], ReadReport]:
+    """The whole episodes of ``settings.episode_steps`` steps of one log, each with ``mc_return``.
+
+    The reader cuts the log every ``episode_steps`` steps and starts each
+    episode with a fresh map; shorter pieces (the log's tail, pieces cut by a
+    gap) are dropped, so every value is a return over the same horizon.
+    """
+    report = ReadReport(str(path))
+    episodes = []
+    with tqdm(desc=f"read {desc}", unit="msg", disable=not progress, leave=False) as bar:
+        for episode in iter_log_episodes(path, report=report, on_message=lambda _: bar.update(), **settings.options()):
+            if episode.shape[0] == settings.episode_steps:
+                episode[keys.MC_RETURN] = mc_returns(episode[keys.NEXT, keys.REWARD], episode[keys.NEXT, keys.DONE], gamma)
+                episodes.append(episode)
+    return episodes, report
+
+
+def held_out_count(num_episodes: int, test_fraction: float, log: LogFile, settings: ReadSettings) -> int:
+    """How many of a log's last episodes are held out: ``test_fraction`` of them (rounded half up), at least one.
+
+    Raises:
+        OpereError: fewer than two whole episodes (one to train on, one to hold out).
+    """
+    if num_episodes < 2:
+        seconds = settings.episode_steps / settings.rate_hz
+        raise OpereError(
+            f"{num_episodes} whole episode{'' if num_episodes == 1 else 's'} of {settings.episode_steps} steps "
+            f"({seconds:g} s of log each); "
+            "at least 2 are needed to train on one and hold one out (lower --episode-steps)",
+            log.path,
+        )
+    return min(num_episodes - 1, max(1, math.floor(test_fraction * num_episodes + 0.5)))
+
+
+# ---------------------------------------------------------------------------
+# The value module and its predictions
+
+
+def make_value_module(in_keys: Sequence[str], hidden: int, members: int, seed: int) -> MinEnsembleValue:
+    """The OPERE min-ensemble on ``in_keys`` (``("map_image",)`` for a map-only state), initialised under ``seed``."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return MinEnsembleValue(
+            lambda: DualEncoderValueNet(inputs=tuple(in_keys), hidden=hidden), num_members=members, in_keys=in_keys
+        )
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """One episode's predictions: ``value`` float32 [T] (the ensemble minimum), ``members`` [T, E], ``std`` [T]."""
+
+    value: torch.Tensor
+    members: torch.Tensor
+    std: torch.Tensor
+
+    @staticmethod
+    def cat(parts: Sequence[Predictions]) -> Predictions:
+        """Episodes' predictions end to end: [sum T]."""
+        return Predictions(*(torch.cat([getattr(p, f) for p in parts]) for f in ("value", "members", "std")))
+
+
+def offline_predictions(module: MinEnsembleValue, episode: TensorDictBase) -> Predictions:
+    """The offline module's estimates of every state of ``episode`` [T], in one batch (eval mode, no TD)."""
+    with torch.inference_mode(), eval_mode(module):
+        out = module(episode.select(*module.in_keys))
+    key, members_key, std_key = module.out_keys
+    return Predictions(out[key][:, 0].clone(), out[members_key][..., 0].clone(), out[std_key][:, 0].clone())
+
+
+def td_inputs(episode: TensorDictBase, in_keys: Sequence[str]) -> TensorDictBase:
+    """What a TD(0) step reads: the value inputs of s and s', the reward and the end flags."""
+    nexts = [(keys.NEXT, k) for k in (*in_keys, keys.REWARD, keys.DONE, keys.TERMINATED)]
+    return episode.select(*in_keys, *nexts)
+
+
+def online_predictions(adapter: OnlineTDAdapter, episode: TensorDictBase, bar: tqdm) -> Predictions:
+    """V(s_t) of each step of ``episode`` under θ' just before its TD(0) update, from the offline weights
+    (``adapter.reset()`` first: each held-out episode is a new run)."""
+    adapter.reset()
+    values, members = [], []
+    for transition in trajectory_transitions(td_inputs(episode, adapter.module.in_keys)):
+        values.append(adapter.step(transition))
+        members.append(adapter.last_members.clone())
+        bar.update()
+    members = torch.stack(members)
+    return Predictions(torch.stack(values), members, members.std(dim=-1, correction=0))
+
+
+def scores(pred: torch.Tensor, true: torch.Tensor) -> dict[str, float | None]:
+    """NRMSE (by the range of the truth) and R² of ``pred`` against ``true``; None where undefined (constant truth)."""
+    out = {}
+    for name, metric in (("nrmse", nrmse), ("r2", r2_score)):
+        try:
+            out[name] = metric(pred, true)
+        except ValueError:
+            out[name] = None
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Outputs
+
+
+@contextlib.contextmanager
+def output_folder(out: Path, overwrite: bool) -> Iterator[Path]:
+    """A temporary folder beside ``out``, moved to ``out`` when the block completes, deleted otherwise.
+
+    Raises:
+        OpereError: ``out`` exists (and ``overwrite`` is not set, or it is not a folder).
+    """
+    if out.exists() and not (overwrite and out.is_dir()):
+        raise OpereError("already exists" + ("" if out.is_dir() else " and is not a folder") + " (--overwrite replaces a folder)", out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        yield work
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(work, 0o777 & ~umask)  # mkdtemp's folder is private; the output gets a new folder's mode
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(work, out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def value_records(
+    episodes: Sequence[TensorDictBase], online: Sequence[Predictions], offline: Sequence[Predictions]
+) -> list[tuple[int, bytes]]:
+    """(log time ns, JSON payload) of one ``/exploration/value`` message per held-out step, in time order."""
+    records = []
+    for episode, with_td, without_td in zip(episodes, online, offline):
+        for t in range(episode.shape[0]):
+            ns = stamp_to_ns(float(episode[keys.STAMP][t]))
+            record = {
+                "stamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+                "episode": int(episode[keys.EPISODE][t]),
+                "step": int(episode[keys.STEP][t]),
+                "value": float(with_td.value[t]),
+                "members": with_td.members[t].tolist(),
+                "std": float(with_td.std[t]),
+                "offline_value": float(without_td.value[t]),
+                "mc_return": float(episode[keys.MC_RETURN][t, 0]),
+            }
+            records.append((ns, json.dumps(record, allow_nan=False).encode()))
+    return sorted(records, key=lambda r: r[0])
+
+
+def annotate_mcap(source: Path, target: Path, records: Iterable[tuple[int, bytes]], *, progress: bool, desc: str) -> Counter:
+    """Copy ``source`` to ``target`` with every message, metadata record and attachment, plus the
+    ``records`` (log time ns, JSON payload) as the ``/exploration/value`` channel (replacing one already there).
+
+    Messages go out in log-time order (a record after the original messages of the same time), with
+    their channels, schemas, log and publish times, sequence numbers and bytes unchanged.
+
+    Returns:
+        messages written per topic.
+    """
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    counts: Counter = Counter()
+    with open(source, "rb") as src, open(target, "wb") as dst:
+        reader = make_reader(src)
+        writer = Writer(dst, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        writer.start(profile=reader.get_header().profile, library="opere_rl recipes/real_logs.py")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        value_schema = writer.register_schema(VALUE_SCHEMA_NAME, "jsonschema", json.dumps(VALUE_SCHEMA).encode())
+        value_channel = writer.register_channel(VALUE_TOPIC, "json", value_schema)
+        originals = (
+            (message.log_time, 0, schema, channel, message)
+            for schema, channel, message in reader.iter_messages(log_time_order=True)
+            if channel.topic != VALUE_TOPIC
+        )
+        added = ((ns, 1, None, None, payload) for ns, payload in records)
+        with tqdm(desc=f"write {desc}", unit="msg", disable=not progress, leave=False) as bar:
+            for log_time, is_value, schema, channel, message in heapq.merge(originals, added, key=lambda m: m[:2]):
+                if is_value:
+                    writer.add_message(value_channel, log_time, message, log_time, counts[VALUE_TOPIC])
+                    counts[VALUE_TOPIC] += 1
+                else:
+                    channel_id = channels.get(channel.id)
+                    if channel_id is None:
+                        if schema is not None and schema.id not in schemas:
+                            schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                        schema_id = 0 if schema is None else schemas[schema.id]
+                        channel_id = channels[channel.id] = writer.register_channel(
+                            channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
+                        )
+                    writer.add_message(channel_id, message.log_time, message.data, message.publish_time, message.sequence)
+                    counts[channel.topic] += 1
+                bar.update()
+        for metadata in reader.iter_metadata():
+            writer.add_metadata(metadata.name, dict(metadata.metadata))
+        for attachment in reader.iter_attachments():
+            writer.add_attachment(attachment.create_time, attachment.log_time, attachment.name, attachment.media_type, attachment.data)
+        writer.finish()
+    return counts
+
+
+def write_predictions_csv(path: Path, rows: Iterable[dict]) -> None:
+    """One row per held-out step (floats written exactly, as ``repr``)."""
+    import csv
+
+    rows = list(rows)
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def prediction_rows(
+    name: str, episodes: Sequence[TensorDictBase], online: Sequence[Predictions], offline: Sequence[Predictions]
+) -> Iterator[dict]:
+    """The ``predictions.csv`` rows of one log's held-out steps."""
+    for episode, with_td, without_td in zip(episodes, online, offline):
+        for t in range(episode.shape[0]):
+            yield {
+                "log": name,
+                "episode": int(episode[keys.EPISODE][t]),
+                "step": int(episode[keys.STEP][t]),
+                "stamp_ns": stamp_to_ns(float(episode[keys.STAMP][t])),
+                "mc_return": repr(float(episode[keys.MC_RETURN][t, 0])),
+                "value": repr(float(with_td.value[t])),
+                "std": repr(float(with_td.std[t])),
+                "offline_value": repr(float(without_td.value[t])),
+                "offline_std": repr(float(without_td.std[t])),
+            }
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
+def results_markdown(results: dict) -> str:
+    """The results table: NRMSE and R² of Ours w/ and w/o TD per log and overall."""
+    lines = [
+        "# Real logs: value prediction against Monte-Carlo returns",
+        "",
+        f"State: {', '.join(results['state_keys'])}; episodes of {results['config']['episode_steps']} steps "
+        f"at {results['config']['rate_hz']:g} Hz, the last {results['config']['test_fraction']:g} of each log held out; "
+        f"NRMSE normalised by the range of the MC returns.",
+        "",
+        "| log | train episodes | test episodes | test steps | NRMSE w/o TD | R² w/o TD | NRMSE w/ TD | R² w/ TD |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    rows = [(name, entry) for name, entry in results["logs"].items()] + [("**overall**", results["overall"])]
+    for name, entry in rows:
+        without, with_td = entry["without_td"], entry["with_td"]
+        lines.append(
+            f"| {name} | {entry['episodes']['train']} | {entry['episodes']['test']} | {entry['steps']['test']} | "
+            f"{_fmt(without['nrmse'])} | {_fmt(without['r2'])} | {_fmt(with_td['nrmse'])} | {_fmt(with_td['r2'])} |"
+        )
+    if any(entry.get("raw_odometry") for entry in results["logs"].values()):
+        lines += ["", "CARMEN logs carry raw odometry poses: their maps blur where the odometry drifted."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_values(
+    path: Path,
+    name: str,
+    episodes: Sequence[TensorDictBase],
+    online: Predictions,
+    offline: Predictions,
+    result: dict,
+    raw_odometry: bool,
+) -> None:
+    """Predicted values w/ and w/o TD (lines; shaded: the members' range) against the MC return over the held-out steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stamps = torch.cat([e[keys.STAMP] for e in episodes])
+    seconds = (stamps - stamps[0]).numpy()
+    truth = torch.cat([e[keys.MC_RETURN][:, 0] for e in episodes]).numpy()
+    figure, axes = plt.subplots(figsize=(10, 4), layout="constrained")
+    axes.plot(seconds, truth, color="black", linewidth=1.5, label="MC return")
+    for label, colour, predictions, entry in (
+        ("Ours w/o TD", "tab:blue", offline, result["without_td"]),
+        ("Ours w/ TD", "tab:orange", online, result["with_td"]),
+    ):
+        members = predictions.members.numpy()
+        axes.fill_between(seconds, members.min(axis=1), members.max(axis=1), color=colour, alpha=0.25, linewidth=0)
+        axes.plot(seconds, predictions.value.numpy(), color=colour, linewidth=1.0,
+                  label=f"{label} (NRMSE {_fmt(entry['nrmse'])}, R² {_fmt(entry['r2'])})")
+    for episode in episodes[1:]:
+        axes.axvline(float(episode[keys.STAMP][0] - stamps[0]), color="grey", linewidth=0.5, linestyle="--")
+    axes.set_xlabel("log time since the first held-out step (s); dashed: episode starts")
+    axes.set_ylabel("value (coverage reward to come)")
+    title = f"{name}: held-out episodes (shaded: ensemble members' range)"
+    if raw_odometry:
+        title += "\nraw odometry poses: the map blurs where they drifted"
+    axes.set_title(title, fontsize=10)
+    axes.legend(fontsize=8, loc="upper right")
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

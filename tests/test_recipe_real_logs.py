@@ -1,0 +1,290 @@
+"""recipes/real_logs.py on an excerpt of the real Intel log: results, the annotated MCAP copy
+(every original message kept, one ``/exploration/value`` message per held-out step, equal to
+predictions recomputed here), determinism, and bad input."""
+
+from __future__ import annotations
+
+import bz2
+import csv
+import itertools
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from opere_rl import keys
+from opere_rl.io import read_trajectory
+from opere_rl.io.convert import carmen_to_mcap
+from opere_rl.io.mcap import stamp_to_ns
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
+from opere_rl.online import OnlineTDAdapter
+from opere_rl.rewards import mc_returns
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import real_logs  # noqa: E402
+import real_logs_utils  # noqa: E402
+
+NAME = "intel-head"
+#: Tiny settings: 10 whole episodes of 24 steps (12 s) from the excerpt, the last 3 held out.
+ARGS = ["--episode-steps", "24", "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "16",
+        "--hidden", "16", "--seed", "3", "--td-lr", "1e-4", "-q"]
+TEST_EPISODES, TEST_STEPS = 3, 72
+
+
+@pytest.fixture(scope="module")
+def excerpt(radish, tmp_path_factory) -> Path:
+    """The first 2,000 lines of the real Intel log (about 130 s of robot time)."""
+    path = tmp_path_factory.mktemp("logs") / f"{NAME}.clf"
+    with bz2.open(radish / "intel.clf.bz2", "rt") as source:
+        path.write_text("".join(itertools.islice(source, 2000)))
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(excerpt, tmp_path_factory) -> Path:
+    """The recipe's output folder for the excerpt."""
+    out = tmp_path_factory.mktemp("run") / "out"
+    assert real_logs.main([str(excerpt), "--out", str(out), *ARGS]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def results(run) -> dict:
+    return json.loads((run / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def predictions(run) -> list[dict]:
+    with open(run / "predictions.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def messages_by_topic(path: Path) -> dict[str, list[tuple[int, int, int, bytes]]]:
+    """topic -> [(log time, publish time, sequence, bytes)] of every message in ``path``, in file order."""
+    out = defaultdict(list)
+    with open(path, "rb") as file:
+        for _, channel, message in make_reader(file).iter_messages(log_time_order=False):
+            out[channel.topic].append((message.log_time, message.publish_time, message.sequence, message.data))
+    return dict(out)
+
+
+def held_out_episodes(excerpt: Path, config: dict, ids: list[int]) -> list:
+    """The held-out episodes read again from the log with the run's settings, with their MC returns."""
+    trajectory = read_trajectory(
+        excerpt, rate_hz=config["rate_hz"], episode_steps=config["episode_steps"], map_size=config["map_size"],
+        max_gap_s=config["max_gap_s"], stamps=True,
+    )
+    episodes = []
+    for i in ids:
+        episode = trajectory[trajectory[keys.EPISODE] == i]
+        assert episode.shape[0] == config["episode_steps"]
+        episode[keys.MC_RETURN] = mc_returns(episode[keys.NEXT, keys.REWARD], episode[keys.NEXT, keys.DONE], config["gamma"])
+        episodes.append(episode)
+    return episodes
+
+
+def offline_module(run: Path) -> MinEnsembleValue:
+    checkpoint = torch.load(run / "value_offline.pt", weights_only=True)
+    in_keys = tuple(checkpoint["in_keys"])
+    module = MinEnsembleValue(
+        lambda: DualEncoderValueNet(inputs=in_keys, hidden=checkpoint["hidden"]),
+        num_members=checkpoint["members"], in_keys=in_keys,
+    )
+    module.load_state_dict(checkpoint["state_dict"])
+    return module.eval()
+
+
+def test_the_log_is_cut_into_episodes_that_start_with_a_fresh_map(excerpt):
+    settings = real_logs_utils.ReadSettings(rate_hz=2.0, episode_steps=24, map_size=32, max_gap_s=5.0)
+    episodes, report = real_logs_utils.read_episodes(excerpt, settings, 1.0, progress=False, desc=NAME)
+    assert [e.shape[0] for e in episodes] == [24] * 10 and report.episodes == 11  # the short tail is dropped
+    for before, after in zip(episodes, episodes[1:]):
+        assert before[keys.NEXT, keys.TERMINATED][:, 0].tolist() == [False] * 23 + [True]
+        # Consecutive: the tick between them is the final state of the first.
+        assert float(after[keys.STAMP][0] - before[keys.STAMP][-1]) == pytest.approx(2 / settings.rate_hz)
+        assert after[keys.MC_RETURN][0, 0] == pytest.approx(float(after[keys.NEXT, keys.REWARD].sum()), rel=1e-5)
+    # Once the robot drives (from the third episode on), each episode starts from far fewer LiDAR cells
+    # than the one before ended with: its map starts empty.
+    for before, after in zip(episodes[2:], episodes[3:]):
+        assert after[keys.COVERAGE][0, 1] < 0.6 * before[keys.NEXT, keys.COVERAGE][-1, 1]
+
+
+def test_results_hold_finite_scores_for_the_held_out_episodes(run, results, predictions):
+    entry = results["logs"][NAME]
+    assert results["state_keys"] == [keys.MAP_IMAGE]  # CARMEN: no camera, map-only state
+    assert results["config"] == json.loads((run / "config.json").read_text())
+    assert entry["episodes"]["train"] == 10 - TEST_EPISODES and entry["episodes"]["test"] == TEST_EPISODES
+    assert entry["episodes"]["test_ids"] == [7, 8, 9]  # the log's last whole episodes
+    assert entry["steps"]["test"] == TEST_STEPS and entry["steps"]["train"] == 7 * 24
+    assert entry["steps"]["read"] > 10 * 24  # the short tail was read, then dropped
+    for scored in (entry, results["overall"]):
+        for variant in ("with_td", "without_td"):
+            assert set(scored[variant]) == {"nrmse", "r2"}
+            assert all(math.isfinite(v) for v in scored[variant].values())
+    assert math.isfinite(results["overall"]["seconds"]["total"])
+    assert len(results["train_history"]) == 1
+    # The scores are those of predictions.csv against its MC returns (computed here with numpy).
+    truth = np.array([float(r["mc_return"]) for r in predictions])
+    for variant, column in (("with_td", "value"), ("without_td", "offline_value")):
+        pred = np.array([float(r[column]) for r in predictions])
+        rmse = np.sqrt(np.mean((pred - truth) ** 2))
+        assert entry[variant]["nrmse"] == pytest.approx(rmse / (truth.max() - truth.min()), rel=1e-6)
+        r2 = 1 - np.sum((truth - pred) ** 2) / np.sum((truth - truth.mean()) ** 2)
+        assert entry[variant]["r2"] == pytest.approx(r2, rel=1e-6, abs=1e-9)
+    # TD adapted the value: w/ TD differs from w/o TD, though both start each episode from the offline weights.
+    first = [r for r in predictions if r["step"] == "0"]
+    assert all(abs(float(r["value"]) - float(r["offline_value"])) < 1e-4 for r in first)
+    assert any(abs(float(r["value"]) - float(r["offline_value"])) > 1e-3 for r in predictions)
+    table = (run / "results.md").read_text()
+    assert f"| {NAME} | 7 | 3 | 72 |" in table and "raw odometry" in table
+    assert (run / "figures" / f"value_{NAME}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (run / "metrics" / "scalars" / "train" / "loss_value.csv").exists()
+    assert not list(run.parent.glob(".*"))  # no temporary folder left beside the output
+
+
+def test_annotated_copy_keeps_every_original_message(run, excerpt, tmp_path):
+    original = tmp_path / "original.mcap"
+    carmen_to_mcap(excerpt, original)
+    expected = messages_by_topic(original)
+    copied = messages_by_topic(run / "logs" / f"{NAME}_value.mcap")
+    assert set(copied) == set(expected) | {real_logs_utils.VALUE_TOPIC}
+    for topic, messages in expected.items():
+        assert sorted(copied[topic]) == sorted(messages), topic
+
+
+def test_value_channel_has_each_held_out_step_and_its_predictions(run, excerpt, results, predictions):
+    with open(run / "logs" / f"{NAME}_value.mcap", "rb") as file:
+        reader = make_reader(file)
+        values = [
+            (schema, channel, message)
+            for schema, channel, message in reader.iter_messages(topics=[real_logs_utils.VALUE_TOPIC])
+        ]
+    schema, channel = values[0][0], values[0][1]
+    assert (schema.name, schema.encoding, channel.message_encoding) == ("opere_rl/ExplorationValue", "jsonschema", "json")
+    records = [json.loads(m.data) for _, _, m in values]
+    log_times = [m.log_time for _, _, m in values]
+    assert len(records) == TEST_STEPS
+
+    # (b) stamps: those of the held-out steps, read again from the log.
+    config = results["config"]
+    episodes = held_out_episodes(excerpt, config, results["logs"][NAME]["episodes"]["test_ids"])
+    stamps = [stamp_to_ns(float(s)) for e in episodes for s in e[keys.STAMP]]
+    assert log_times == stamps
+    assert [r["stamp"]["sec"] * 1_000_000_000 + r["stamp"]["nsec"] for r in records] == stamps
+    assert [int(r["stamp_ns"]) for r in predictions] == stamps
+
+    # The values are exactly those of predictions.csv, and consistent with each other.
+    for record, row in zip(records, predictions):
+        assert record["value"] == float(row["value"]) and record["offline_value"] == float(row["offline_value"])
+        assert record["std"] == float(row["std"]) and record["mc_return"] == float(row["mc_return"])
+        assert record["value"] == min(record["members"]) and len(record["members"]) == 2
+        assert record["std"] == pytest.approx(float(np.std(np.float32(record["members"]))), rel=1e-5, abs=1e-7)
+
+    # Recomputed here: MC returns, the offline module's values, and the online TD(0) values.
+    truth = torch.cat([e[keys.MC_RETURN][:, 0] for e in episodes])
+    assert [r["mc_return"] for r in records] == truth.tolist()
+    module = offline_module(run)
+    with torch.inference_mode(), eval_mode(module):
+        offline = torch.cat([module(e.select(keys.MAP_IMAGE))[keys.STATE_VALUE][:, 0] for e in episodes])
+    torch.testing.assert_close(torch.tensor([r["offline_value"] for r in records]), offline, rtol=1e-5, atol=1e-5)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        adapter = OnlineTDAdapter(module, lr=config["td_lr"], gamma=config["gamma"])
+        online = []
+        for episode in episodes:
+            adapter.reset()
+            online += [adapter.step(episode[t : t + 1]) for t in range(episode.shape[0])]
+    finally:
+        torch.set_num_threads(threads)
+    torch.testing.assert_close(torch.tensor([r["value"] for r in records]), torch.stack(online), rtol=1e-4, atol=1e-4)
+
+
+def test_same_seed_gives_the_same_results(run, results, excerpt, tmp_path):
+    out = tmp_path / "again"
+    assert real_logs.main([str(excerpt), "--out", str(out), *ARGS]) == 0
+    again = json.loads((out / "results.json").read_text())
+
+    def without_seconds(value):
+        if isinstance(value, dict):
+            return {k: without_seconds(v) for k, v in value.items() if k != "seconds"}
+        return value
+
+    assert without_seconds(again) == without_seconds(results)
+    assert (out / "predictions.csv").read_text() == (run / "predictions.csv").read_text()
+
+
+def test_an_mcap_log_is_copied_whole_and_scored_like_its_carmen_source(results, excerpt, tmp_path):
+    """An MCAP log with a foreign topic and a metadata record: the copy keeps both; the scores
+    equal those of the CARMEN log it was converted from."""
+    converted = tmp_path / "converted.mcap"
+    carmen_to_mcap(excerpt, converted)
+    log = tmp_path / f"{NAME}.mcap"
+    with open(converted, "rb") as source, open(log, "wb") as target:
+        writer = Writer(target)
+        writer.start(profile="ros2")
+        ids = {}
+        extra = writer.register_channel("/robot/notes", "json", 0)
+        for i, (schema, channel, message) in enumerate(make_reader(source).iter_messages()):
+            if channel.topic not in ids:
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            writer.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time, message.sequence)
+            if i % 500 == 0:
+                writer.add_message(extra, message.log_time, json.dumps({"i": i}).encode(), message.log_time)
+        writer.add_metadata("robot", {"name": "intel"})
+        writer.finish()
+    out = tmp_path / "out"
+    assert real_logs.main([str(log), "--out", str(out), *ARGS]) == 0
+    copy = out / "logs" / f"{NAME}_value.mcap"
+    expected, copied = messages_by_topic(log), messages_by_topic(copy)
+    assert set(copied) == set(expected) | {real_logs_utils.VALUE_TOPIC} and "/robot/notes" in copied
+    for topic, messages in expected.items():
+        assert sorted(copied[topic]) == sorted(messages), topic
+    with open(copy, "rb") as file:
+        assert [(m.name, m.metadata) for m in make_reader(file).iter_metadata()] == [("robot", {"name": "intel"})]
+    scored = json.loads((out / "results.json").read_text())["logs"][NAME]
+    assert scored["format"] == "mcap"
+    assert (scored["with_td"], scored["without_td"]) == (results["logs"][NAME]["with_td"], results["logs"][NAME]["without_td"])
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda d, excerpt: [str(d / "missing.clf")], "missing.clf: no such file"),
+        (lambda d, excerpt: [_write(d / "notes.txt", b"not a robot log\n")], "notes.txt: neither a CARMEN log nor an MCAP file"),
+        (lambda d, excerpt: [_write(d / "image.mcap", b"\x89PNG\r\n\x1a\n" + bytes(64))], "image.mcap: neither"),
+        (lambda d, excerpt: [str(excerpt), "--episode-steps", "200"], f"{NAME}.clf: 1 whole episode of 200 steps"),
+        (lambda d, excerpt: [str(excerpt), str(d)], "inputs: is a folder"),
+    ],
+    ids=["missing", "text-file", "foreign-binary", "too-few-episodes", "folder"],
+)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(make, message, excerpt, tmp_path, capsys):
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    out = tmp_path / "out"
+    assert real_logs.main([*make(inputs, excerpt), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("real_logs: error: ") and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inputs"]  # no output folder, no temporary one
+
+
+def test_no_logs_found_exits_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(real_logs_utils, "DEFAULT_LOG_DIR", tmp_path / "radish")
+    out = tmp_path / "out"
+    assert real_logs.main(["--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("real_logs: error: ") and "no logs given and no *.clf.bz2 logs found" in err
+    assert not out.exists()
+
+
+def _write(path: Path, data: bytes) -> str:
+    path.write_bytes(data)
+    return str(path)

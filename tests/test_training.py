@@ -1,0 +1,82 @@
+"""train_offline: the shared offline loop reaches the least-squares solution, is a function of its seed,
+drops one-step batches; OutputScale and the per-candidate networks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from opere_rl.modules import CandidateScoreNet, DualEncoderValueNet, MinEnsembleValue, OutputScale, set_output_scale, squash_features
+from opere_rl.objectives import MCValueLoss
+from opere_rl.training import OfflineTraining, batches_per_epoch, train_offline
+
+
+def regression_data(n: int = 256) -> tuple[TensorDict, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(n, 3, generator=g)
+    y = x @ torch.tensor([1.5, -2.0, 0.5]) + 3.0 + 0.1 * torch.randn(n, generator=g)
+    return TensorDict(observation=x, mc_return=y[:, None], batch_size=[n]), y
+
+
+def test_mc_training_reaches_least_squares() -> None:
+    data, y = regression_data()
+    value = MinEnsembleValue(nn.Linear(3, 1), num_members=2, in_keys=("observation",), seed=0)
+    history = train_offline(MCValueLoss(value), data, OfflineTraining(epochs=60, batch_size=32, lr=3e-2), seed=0, progress=False)
+    design = torch.cat([data["observation"], torch.ones(len(y), 1)], dim=1)
+    solution = torch.linalg.lstsq(design, y[:, None]).solution[:, 0]  # independent: the normal equations
+    for member in value.members:
+        torch.testing.assert_close(torch.cat([member.weight[0], member.bias]).detach(), solution, atol=5e-2, rtol=0)
+    assert len(history) == 60 and history[-1]["loss_value"] < 0.05 < history[0]["loss_value"]
+    assert not value.training  # left in eval mode
+
+
+def test_same_seed_same_weights_other_seed_other_order() -> None:
+    data, _ = regression_data(64)
+
+    def weights(seed: int) -> torch.Tensor:
+        torch.manual_seed(0)
+        net = nn.Linear(3, 1)
+        value = MinEnsembleValue(net, num_members=1, in_keys=("observation",), seed=0)
+        train_offline(MCValueLoss(value), data, OfflineTraining(epochs=2, batch_size=16, lr=1e-2), seed=seed, progress=False)
+        return value.members[0].weight.detach().clone()
+
+    assert torch.equal(weights(1), weights(1))
+    assert not torch.equal(weights(1), weights(2))
+
+
+def test_batches_per_epoch_drops_a_single_trailing_step() -> None:
+    assert [batches_per_epoch(n, 32) for n in (64, 65, 66, 10)] == [2, 2, 3, 1]
+    with pytest.raises(ValueError):
+        OfflineTraining(batch_size=1)
+
+
+def test_output_scale_is_affine_and_saved() -> None:
+    torch.manual_seed(0)
+    net = DualEncoderValueNet(hidden=8, inputs=("map_image",))
+    images = torch.randint(0, 255, (4, 3, 32, 32), dtype=torch.uint8)
+    net.eval()
+    raw = net(images)
+    set_output_scale(net, 10.0, 4.0)
+    torch.testing.assert_close(net(images), 10.0 + 4.0 * raw)
+    state = net.state_dict()
+    assert float(state["output.shift"]) == 10.0 and float(state["output.scale"]) == 4.0
+    with pytest.raises(ValueError):
+        OutputScale().set(0.0, 0.0)
+
+
+def test_candidate_scores_are_the_head_on_state_and_candidate_features() -> None:
+    torch.manual_seed(0)
+    net = CandidateScoreNet(hidden=8, inputs=("map_image",)).eval()
+    images = torch.randint(0, 255, (2, 3, 32, 32), dtype=torch.uint8)
+    candidates = torch.randn(2, 5, 6) * torch.tensor([5.0, 5.0, 7.0, 3.0, 100.0, 1000.0])
+    scores = net(images, candidates)
+    assert scores.shape == (2, 5)
+    state = net.encoders[0](images)  # a second path: the head on [state features, squashed candidate k]
+    for k in range(5):
+        expected = net.head(torch.cat([state, squash_features(candidates[:, k])], dim=-1))[:, 0]
+        torch.testing.assert_close(scores[:, k], expected)
+    torch.testing.assert_close(squash_features(torch.tensor([-(torch.e - 1), 0.0, torch.e**2 - 1])), torch.tensor([-1.0, 0.0, 2.0]))
+    only_candidates = CandidateScoreNet(hidden=8, inputs=())
+    assert only_candidates(candidates).shape == (2, 5)
