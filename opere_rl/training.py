@@ -6,6 +6,15 @@ step (e.g. :meth:`~opere_rl.objectives.FQELoss.update_target`). Batches are
 drawn under a generator seeded by ``seed``, so a run is a function of its seed
 on a given machine.
 
+Under ``torchrun`` (an initialised ``torch.distributed`` process group) the
+loss runs inside :class:`~torch.nn.parallel.DistributedDataParallel`: every
+rank draws the same shuffled order, takes its own shard of it
+(``order[rank::world]``, equal lengths) and DDP averages the gradients, so one
+step equals a single-process step on the union of the ranks' batches and the
+ranks keep identical weights. BatchNorm normalises each rank's batch on its
+own (SyncBatchNorm needs GPUs); the running statistics follow rank 0 (DDP
+broadcasts buffers) until precise BN recomputes them identically everywhere.
+
 After training, every BatchNorm's running statistics are recomputed over the
 training data ("precise BN", :func:`recalibrate_batchnorm`): MobileNetV3's
 BatchNorm layers average with momentum 0.01, so after a short training their
@@ -19,8 +28,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 
@@ -50,6 +61,18 @@ class OfflineTraining:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
             raise ValueError(f"need epochs >= 1, batch_size >= 2 and lr > 0, got {self}")
+
+
+def rank_and_world() -> tuple[int, int]:
+    """(rank, world size) of the default ``torch.distributed`` process group; (0, 1) without one."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def shard(order: torch.Tensor, rank: int, world: int) -> torch.Tensor:
+    """Rank ``rank``'s share of ``order``: every ``world``-th index from ``rank``, all shards cut to one length."""
+    return order[rank::world][: len(order) // world]
 
 
 def batches_per_epoch(n: int, batch_size: int) -> int:
@@ -132,10 +155,11 @@ def train_offline(
         loss: a loss module; its parameters (network and loss's own) are optimised.
         data: flat [N] steps (in memory or memmap) holding the keys the loss reads;
             batches are gathered by index, so a memmap dataset is never loaded whole.
+            Under ``torch.distributed``, the same data on every rank (each reads only its shard's rows).
         training: the budget.
         seed: seeds the batch order.
         after_step: called after every optimiser step.
-        on_epoch: called with (epoch, mean of each loss output over the epoch).
+        on_epoch: called with (epoch, mean of each loss output over the epoch, this rank's batches).
         progress: show a progress bar over the batches.
         desc: the progress bar's label.
 
@@ -144,22 +168,24 @@ def train_offline(
         networks are left in eval mode.
     """
     n = data.shape[0]
-    if n < 2:
-        raise ValueError(f"need at least 2 steps to train on, got {n}")
-    batch_size = min(training.batch_size, n)
+    rank, world = rank_and_world()
+    if n // world < 2:
+        raise ValueError(f"need at least 2 steps per rank to train on, got {n} for {world} rank(s)")
+    batch_size = min(training.batch_size, n // world)
     params = [p for p in loss.parameters() if p.requires_grad]
     optimiser = torch.optim.Adam(params, lr=training.lr, weight_decay=training.weight_decay)
     generator = torch.Generator().manual_seed(int(seed))
-    per_epoch = batches_per_epoch(n, batch_size)
+    per_epoch = batches_per_epoch(n // world, batch_size)
     history: list[dict[str, float]] = []
     set_mode(loss, True)
-    with tqdm(total=training.epochs * per_epoch, desc=desc, unit="batch", disable=not progress, leave=False) as bar:
+    model = DistributedDataParallel(loss) if world > 1 else loss
+    with tqdm(total=training.epochs * per_epoch, desc=desc, unit="batch", disable=not progress or rank > 0, leave=False) as bar:
         for epoch in range(training.epochs):
-            order = torch.randperm(n, generator=generator)
+            order = shard(torch.randperm(n, generator=generator), rank, world)
             sums: dict[str, float] = {}
             for b in range(per_epoch):
                 batch = data[order[b * batch_size : (b + 1) * batch_size]]
-                out = loss(batch)
+                out = model(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss_"))
                 optimiser.zero_grad(set_to_none=True)
                 total.backward()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import hydra
 import torch
+import torch.distributed as dist
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
@@ -35,6 +37,28 @@ from opere_rl.errors import OpereError
 from opere_rl.online import OnlineTDAdapter
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
+RANK = 0  # this process's rank under torchrun (set in start_distributed)
+
+
+def start_distributed(cfg: DictConfig) -> None:
+    """Under ``torchrun`` (``WORLD_SIZE`` > 1): join the process group (gloo on CPU, nccl on GPU) and
+    take rank 0's output folder; the offline training then runs data-parallel (DDP) over the ranks
+    while rank 0 alone simulates, predicts, evaluates and writes."""
+    global RANK
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return
+    dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    RANK = dist.get_rank()
+    shared = [cfg.output_dir]
+    dist.broadcast_object_list(shared, src=0)
+    cfg.output_dir, cfg.workers = shared[0], 1
+    if RANK > 0:
+        cfg.progress = False
+
+
+def barrier() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
 
 
 class Run:
@@ -84,8 +108,9 @@ class Run:
             ("train", BehaviourPolicy(self.seed), data.train_episodes, self.seed),
             ("test", self.target, data.test_episodes, self.seed + TEST_SEED_OFFSET),
         ):
-            if not (self.dir / part).exists():
+            if RANK == 0 and not (self.dir / part).exists():
                 simulate_dataset(self.env(), policy, self.dir / part, episodes=episodes, seed=sim_seed, gamma=data.gamma, progress=self.cfg.progress)
+        barrier()
         train = U.with_target_probs(load_dataset(self.dir / "train" / "dataset").storage[:], self.target)
         test = U.with_target_probs(load_dataset(self.dir / "test" / "dataset").storage[:], self.target)
         return train, test
@@ -101,8 +126,9 @@ class Run:
                 module.load_state_dict(torch.load(path, weights_only=True))
                 return module.eval()
             torch.manual_seed(seed)
-            fit(module)
-            U.save_atomic(module.state_dict(), path)
+            fit(module)  # under torchrun every rank trains (DDP), rank 0 saves
+            if RANK == 0:
+                U.save_atomic(module.state_dict(), path)
             return module.eval()
 
         m, b = cfg.model, cfg.baselines
@@ -191,6 +217,8 @@ class Run:
         started = time.perf_counter()
         train, test = self.timed("data", self.datasets)
         models = self.timed("training", lambda: self.models(train))
+        if RANK > 0:  # under torchrun the other ranks only help train
+            return {}
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(test)))
         predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, test, points)))
         results = {
@@ -225,6 +253,9 @@ def main(cfg: DictConfig) -> None:
     except KeyboardInterrupt:
         print("opere_mc_td: interrupted; finished stages are kept: re-run with the same output_dir to resume", file=sys.stderr)
         sys.exit(1)
+    finally:
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def run_one(config: dict, env_name: str, seed: int) -> dict:
@@ -244,7 +275,8 @@ def run_all(cfg: DictConfig) -> dict[str, list[dict]]:
     done: dict[tuple[str, int], dict] = {}
     if cfg.workers == 1:
         for env_name, seed in jobs:
-            print(f"[{env_name} seed {seed}]", flush=True)
+            if RANK == 0:
+                print(f"[{env_name} seed {seed}]", flush=True)
             done[env_name, seed] = run_one(config, env_name, seed)
     else:  # workers are quiet but for their one-line summaries; one bar over the runs here
         config["progress"] = False
@@ -258,9 +290,12 @@ def run_all(cfg: DictConfig) -> dict[str, list[dict]]:
 def pipeline(cfg: DictConfig) -> None:
     started = time.perf_counter()
     check_config(cfg)
+    start_distributed(cfg)
     U.set_progress(cfg.progress)
     out = Path(cfg.output_dir)
     raw = run_all(cfg)
+    if RANK > 0:
+        return
     results = aggregate(raw, cfg)
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
     figures(raw, cfg, out / "figures")

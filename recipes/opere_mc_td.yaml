@@ -47,7 +47,7 @@ baselines:
   dice: bestdice
 
 regret:
-  per_episode: 2     # evenly spaced branching steps examined per test episode
+  per_episode: 3     # evenly spaced branching steps examined per test episode
   rollouts: 2        # expert: rollouts of the target policy per candidate
   horizon: 20        # expert: steps per rollout
   min_margin: 0.05   # keep decisions where the expert's best beats the runner-up by this fraction

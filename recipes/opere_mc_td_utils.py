@@ -305,7 +305,7 @@ def replay_states(env: ExplorationEnv, seed: int, actions: torch.Tensor, steps: 
 
 
 def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: int, cfg, target: CandidatePolicy) -> list[dict]:
-    """Branching decisions of the test episodes: evenly spaced steps with ≥ 2 valid candidates, kept
+    """Branching decisions of the test episodes: evenly spaced inner steps with ≥ 2 valid candidates, kept
     where the expert's margin (best minus runner-up value, by rollouts of the target policy) is at
     least ``cfg.min_margin`` of the best value. Each keeps its snapshot's observation, the states its
     candidates lead to (known map only), the logged action and the expert's choice."""
@@ -316,7 +316,8 @@ def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: i
         branching = torch.nonzero(mask.sum(-1) >= 2).squeeze(-1).tolist()
         if not branching:
             continue
-        picks = sorted({branching[int(i)] for i in np.linspace(0, len(branching) - 1, cfg.per_episode).round()})
+        # evenly spaced inside the episode (not its first and last steps: every episode starts alike)
+        picks = sorted({branching[int(i)] for i in np.linspace(0, len(branching) - 1, cfg.per_episode + 2)[1:-1].round()})
         snapshots = replay_states(env, episode_seed(seed, index), episode.get(keys.ACTION), set(picks))
         for t in picks:
             expert = expert_choice(

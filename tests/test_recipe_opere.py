@@ -112,3 +112,18 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert result.returncode == 2
     assert "opere_mc_td: error:" in result.stderr and "moon" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "bad" / "results.json").exists() and not (tmp_path / "bad" / "runs").exists()
+
+
+def test_runs_under_torchrun_with_two_ranks(tmp_path: Path) -> None:
+    """`torchrun --nproc-per-node 2 recipes/opere_mc_td.py`: DDP training over two gloo ranks, rank 0 writes."""
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531", str(RECIPE),
+               *TINY, "envs=[cave]", "num_seeds=1", f"output_dir={out}"]
+    result = subprocess.run(command, capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["table1"]) == ["cave"] and all(is_stat(results["table1"]["cave"][m]["nrmse"]) for m in METHODS)
+    assert sorted(p.name for p in (out / "runs" / "cave" / "seed_0" / "checkpoints").iterdir()) == [
+        "dice.pt", "fqe.pt", "is.pt", "ours.pt", "single.pt"]
+    assert result.stdout.count("results in") == 1  # only rank 0 reports
