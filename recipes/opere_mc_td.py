@@ -41,13 +41,13 @@ RANK = 0  # this process's rank under torchrun (set in start_distributed)
 
 
 def start_distributed(cfg: DictConfig) -> None:
-    """Under ``torchrun`` (``WORLD_SIZE`` > 1): join the process group (gloo on CPU, nccl on GPU) and
+    """Under ``torchrun`` (``WORLD_SIZE`` > 1): join a gloo process group (the recipe trains on CPU) and
     take rank 0's output folder; the offline training then runs data-parallel (DDP) over the ranks
     while rank 0 alone simulates, predicts, evaluates and writes."""
     global RANK
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return
-    dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    dist.init_process_group("gloo")
     RANK = dist.get_rank()
     shared = [cfg.output_dir]
     dist.broadcast_object_list(shared, src=0)
@@ -94,6 +94,10 @@ class Run:
         return value
 
     def log(self, method: str):
+        """The per-epoch CSV logging of one method's training (rank 0 only under torchrun)."""
+        if RANK > 0:
+            return None
+
         def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
             for k, v in metrics.items():
                 self.logger.log_scalar(f"{self.env_name}_seed{self.seed}_{method}_{k}", v, step=epoch)
