@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 from tqdm.auto import tqdm
 
+from opere_rl.argtypes import discount, positive_float, positive_int
 from opere_rl.errors import OpereError
 
 if TYPE_CHECKING:
@@ -133,27 +134,6 @@ def _topics(args: argparse.Namespace) -> None:
         print(f"{topic}\t{schema}")
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _discount(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="opere-rl", description=__doc__.split("\n\n")[0])
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -180,10 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
         ingest.add_argument(f"--{role}", default=None, metavar="TOPIC", help=help_text)
     ingest.add_argument("--fixed-frame", default="map")
     ingest.add_argument("--base-frame", default="base_link")
-    ingest.add_argument("--rate", type=_positive_float, default=2.0, help="decision rate in Hz without a decision channel")
-    ingest.add_argument("--max-gap", type=_positive_float, default=5.0, help="seconds of silence that make a gap")
+    ingest.add_argument("--rate", type=positive_float, default=2.0, help="decision rate in Hz without a decision channel")
+    ingest.add_argument("--max-gap", type=positive_float, default=5.0, help="seconds of silence that make a gap")
     ingest.add_argument("--on-gap", choices=("split", "hold", "error"), default="split")
-    ingest.add_argument("--gamma", type=_discount, default=1.0, help="discount of the stored MC returns")
+    ingest.add_argument("--gamma", type=discount, default=1.0, help="discount of the stored MC returns")
     ingest.add_argument("--recover", action="store_true", help="read the readable part of a truncated MCAP")
     ingest.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     ingest.set_defaults(run=_ingest)
@@ -191,11 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     simulate = commands.add_parser("simulate", help="simulated exploration episodes → MCAP logs and a dataset")
     simulate.add_argument("--world", default="corridor", help="corridor, room, mine, cave, or a floor-plan file")
     simulate.add_argument("--world-seed", type=int, default=0, help="seed of a procedural world")
-    simulate.add_argument("--episodes", type=_positive_int, default=4)
+    simulate.add_argument("--episodes", type=positive_int, default=4)
     simulate.add_argument("--policy", choices=("behaviour", "target", "nearest"), default="behaviour")
     simulate.add_argument("--seed", type=int, default=0)
-    simulate.add_argument("--max-steps", type=_positive_int, default=600, help="steps of 0.5 s per episode")
-    simulate.add_argument("--gamma", type=_discount, default=1.0, help="discount of the stored MC returns")
+    simulate.add_argument("--max-steps", type=positive_int, default=600, help="steps of 0.5 s per episode")
+    simulate.add_argument("--gamma", type=discount, default=1.0, help="discount of the stored MC returns")
     simulate.add_argument("--out", required=True, help="folder for logs/ and dataset/")
     simulate.add_argument("--overwrite", action="store_true")
     simulate.set_defaults(run=_simulate)

@@ -35,6 +35,7 @@ from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_
 from opere_rl.envs.simulate import simulate_dataset
 from opere_rl.errors import OpereError
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.training import torch_threads
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
 RANK = 0  # this process's rank under torchrun (set in start_distributed)
@@ -157,7 +158,7 @@ class Run:
         """V(s_t) of every method on every test step, with the truth and the exploration %, and
         Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
         episodes = U.split_by_episode(test)
-        with U.threads(1):
+        with torch_threads(1):
             ours = U.online_predictions(self.adapter(models["Ours"]), episodes, "Ours: online TD(0)", points)
             single = U.online_predictions(self.adapter(models["single network"]), episodes, "single network: online TD(0)")
         offline = U.ensemble_predictions(models["Ours"], test)
@@ -209,7 +210,7 @@ class Run:
         scorers["Frontier"] = U.frontier_scorer(self.target)
         seed = U.stage_seed("closed_loop", self.seed)
         out = {}
-        with U.threads(1):
+        with torch_threads(1):
             for method in ("Frontier", *METHODS):
                 adapter = self.adapter(models["Ours"]) if method == "Ours" else None
                 scorer = U.value_scorer(adapter.module) if adapter is not None else scorers[method]

@@ -11,8 +11,7 @@ from __future__ import annotations
 import json
 import os
 import zlib
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -193,17 +192,6 @@ def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> DICELoss
 def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, cfg, seed: int, log) -> DICELoss:
     train_offline(loss, data, training, seed=seed, on_epoch=log, desc=f"DICE ({cfg.dice})", progress=_PROGRESS["on"])
     return loss.eval()
-
-
-@contextmanager
-def threads(n: int) -> Iterator[None]:
-    """torch's intra-op threads set to ``n`` inside (batch-1 online work runs fastest on one)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 # ---- value predictions on test episodes ------------------------------------------------------

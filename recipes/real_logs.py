@@ -49,7 +49,6 @@ writes nothing.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import tempfile
@@ -57,7 +56,7 @@ import time
 from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import torch
 from tensordict import TensorDict
@@ -65,12 +64,13 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.argtypes import discount, positive_float, positive_int
 from opere_rl.errors import OpereError
 from opere_rl.io.trajectories import ReadReport
 from opere_rl.modules import MinEnsembleValue, set_output_scale
 from opere_rl.objectives import MCValueLoss
 from opere_rl.online import OnlineTDAdapter
-from opere_rl.training import OfflineTraining, train_offline
+from opere_rl.training import OfflineTraining, torch_threads, train_offline
 
 from real_logs_utils import (
     LogFile,
@@ -134,17 +134,6 @@ class LogData:
     @property
     def camera(self) -> bool:
         return keys.PIXELS in self.test[0].keys()
-
-
-@contextlib.contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` intra-op threads, then restore torch's count."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def load_logs(config: Config, logs: Sequence[LogFile], sources: Path, progress: bool) -> list[LogData]:
@@ -309,31 +298,10 @@ def _fraction(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
-
-
 def _batch_size(text: str) -> int:
     value = int(text)
     if value < 2:
         raise argparse.ArgumentTypeError(f"must be at least 2 (BatchNorm trains on batches), got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _discount(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
     return value
 
 
@@ -345,20 +313,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     options = (
-        ("--episode-steps", "episode_steps", _positive_int, "decision steps per episode"),
+        ("--episode-steps", "episode_steps", positive_int, "decision steps per episode"),
         ("--test-fraction", "test_fraction", _fraction, "fraction of each log's last episodes held out"),
         ("--seed", "seed", int, "seeds the initialisation and the batch order"),
-        ("--rate", "rate_hz", _positive_float, "decision rate (Hz)"),
-        ("--map-size", "map_size", _positive_int, "map image side (pixels)"),
-        ("--max-gap", "max_gap_s", _positive_float, "seconds of sensor silence that cut an episode"),
-        ("--gamma", "gamma", _discount, "discount of the MC returns and the TD(0) target"),
-        ("--epochs", "epochs", _positive_int, "offline MC training epochs"),
+        ("--rate", "rate_hz", positive_float, "decision rate (Hz)"),
+        ("--map-size", "map_size", positive_int, "map image side (pixels)"),
+        ("--max-gap", "max_gap_s", positive_float, "seconds of sensor silence that cut an episode"),
+        ("--gamma", "gamma", discount, "discount of the MC returns and the TD(0) target"),
+        ("--epochs", "epochs", positive_int, "offline MC training epochs"),
         ("--batch-size", "batch_size", _batch_size, "offline minibatch size"),
-        ("--lr", "lr", _positive_float, "offline Adam learning rate"),
-        ("--td-lr", "td_lr", _positive_float, "online TD(0) Adam learning rate"),
-        ("--hidden", "hidden", _positive_int, "hidden width of each member's MLP head"),
-        ("--members", "members", _positive_int, "ensemble members"),
-        ("--threads", "threads", _positive_int, "torch threads for reading and training (online TD runs on 1)"),
+        ("--lr", "lr", positive_float, "offline Adam learning rate"),
+        ("--td-lr", "td_lr", positive_float, "online TD(0) Adam learning rate"),
+        ("--hidden", "hidden", positive_int, "hidden width of each member's MLP head"),
+        ("--members", "members", positive_int, "ensemble members"),
+        ("--threads", "threads", positive_int, "torch threads for reading and training (online TD runs on 1)"),
     )
     for flag, field, kind, help_text in options:
         default = getattr(defaults, field)
