@@ -150,14 +150,13 @@ class Run:
         o = self.cfg.online
         return OnlineTDAdapter(value, lr=o.lr, gamma=self.cfg.data.gamma, updates_per_step=o.updates_per_step)
 
-    def decisions(self, test):
+    def decisions(self, episodes):
         """The branching decision points of the test episodes, with the expert's choice (rollouts)."""
-        return U.decision_points(self.env(), U.split_by_episode(test), self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
+        return U.decision_points(self.env(), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
 
-    def predictions(self, models, test, points):
+    def predictions(self, models, test, episodes, points):
         """V(s_t) of every method on every test step, with the truth and the exploration %, and
         Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
-        episodes = U.split_by_episode(test)
         with torch_threads(1):
             ours = U.online_predictions(self.adapter(models["Ours"]), episodes, "Ours: online TD(0)", points)
             single = U.online_predictions(self.adapter(models["single network"]), episodes, "single network: online TD(0)")
@@ -174,11 +173,11 @@ class Run:
             "DICE": U.q_state_values(models["DICE"], test),
         }
 
-    def rollout_truth(self, test):
+    def rollout_truth(self, test, episodes):
         """Rollout values of the target policy at every ``stride``-th test step (``ground_truth=rollouts``)."""
         r = self.cfg.rollouts
         env, values, steps = self.env(), [], []
-        for index, episode in enumerate(U.split_by_episode(test)):
+        for index, episode in enumerate(episodes):
             picks = set(range(0, episode.shape[0], r.stride))
             states = U.replay_states(env, U.episode_seed(self.seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
             truth = ground_truth_values(env, [states[t] for t in sorted(states)], self.target, r.n, self.cfg.data.gamma,
@@ -224,15 +223,16 @@ class Run:
         models = self.timed("training", lambda: self.models(train))
         if RANK > 0:  # under torchrun the other ranks only help train
             return {}
-        points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(test)))
-        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, test, points)))
+        episodes = U.split_by_episode(test)
+        points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
+        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, test, episodes, points)))
         results = {
             "predictions": predictions,
             "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
             "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models))),
         }
         if self.cfg.ground_truth == "rollouts":
-            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(test)))
+            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(test, episodes)))
         print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
               + f"; {time.perf_counter() - started:.0f} s", flush=True)
         return results
