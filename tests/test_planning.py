@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from opere_rl.envs.planning import astar, disc, follow_path, inflate, octile, path_distance_field, path_length
+from scipy import ndimage
+
+from opere_rl.envs.planning import astar, disc, disc_rectangles, follow_path, inflate, octile, path_distance_field, path_length
 
 
 def grid(drawing: str) -> np.ndarray:
@@ -35,6 +37,26 @@ def test_inflate_single_cell_is_a_disc():
     expected = (rows - 4) ** 2 + (cols - 4) ** 2 <= 4
     np.testing.assert_array_equal(grown, expected)
     assert grown.sum() == 13  # the radius-2 disc: 1 + 4 + 4 + 4 cells
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3, 4, 7])
+def test_inflate_equals_binary_dilation_by_the_disc(radius):
+    """The separable rectangles give exactly scipy's dilation by the disc, walls at the edges included."""
+    rng = np.random.default_rng(radius)
+    for _ in range(10):
+        occupied = rng.random((int(rng.integers(1, 40)), int(rng.integers(1, 40)))) < rng.uniform(0.0, 0.2)
+        occupied[0, :] |= rng.random(occupied.shape[1]) < 0.3
+        np.testing.assert_array_equal(inflate(occupied, radius), ndimage.binary_dilation(occupied, structure=disc(radius)))
+
+
+def test_disc_rectangles_cover_the_disc_exactly():
+    # r = 3: rows 0 reach ±3 columns, rows ±1..±2 reach ±2, rows ±3 reach 0 (3² − 3² = 0).
+    assert disc_rectangles(3) == [(0, 3), (2, 2), (3, 0)]
+    for radius in range(8):
+        union = np.zeros((2 * radius + 1,) * 2, dtype=bool)
+        for half_height, half_width in disc_rectangles(radius):
+            union[radius - half_height : radius + half_height + 1, radius - half_width : radius + half_width + 1] = True
+        np.testing.assert_array_equal(union, disc(radius))
 
 
 def test_inflate_radius_zero_is_a_copy_and_disc_rejects_negative():

@@ -338,8 +338,8 @@ class ExplorationEnv(gym.Env):
         cells = astar(coarse, coarse_start, coarse_goal)
         if cells is None:
             return np.zeros((0, 2)), False
-        waypoints = [grid.cell_centres(*_coarse_centre(cell, factor, rows, cols)) for cell in cells[1:-1]]
-        return np.array(waypoints + [tuple(goal_xy)], dtype=np.float64).reshape(-1, 2), reaches
+        waypoints = np.stack(grid.cell_centres(*_coarse_centre(np.array(cells[1:-1]).reshape(-1, 2).T, factor, rows, cols)), axis=1)
+        return np.vstack([waypoints, np.reshape(goal_xy, (1, 2))]).astype(np.float64), reaches
 
     def _info(self) -> dict[str, Any]:
         state = self._state
@@ -385,7 +385,11 @@ def _coarsen(traversable: np.ndarray, factor: int) -> np.ndarray:
     height, width = traversable.shape
     padded = np.zeros((-(-height // factor) * factor, -(-width // factor) * factor), dtype=bool)
     padded[:height, :width] = traversable
-    return padded.reshape(padded.shape[0] // factor, factor, padded.shape[1] // factor, factor).all(axis=(1, 3))
+    coarse = padded[::factor, ::factor].copy()
+    for dr in range(factor):
+        for dc in range(factor):
+            coarse &= padded[dr::factor, dc::factor]
+    return coarse
 
 
 def _component(traversable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
@@ -395,8 +399,8 @@ def _component(traversable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
     return labels == labels[cell]
 
 
-def _coarse_centre(cell: tuple[int, int], factor: int, rows: slice, cols: slice) -> tuple[float, float]:
-    """Fine-grid (row, col) coordinates of a coarse cell's centre, in the full grid."""
+def _coarse_centre(cell: tuple | np.ndarray, factor: int, rows: slice, cols: slice) -> tuple:
+    """Fine-grid (row, col) coordinates of a coarse cell's centre (or of cells: rows [N], cols [N]), in the full grid."""
     return (cell[0] + 0.5) * factor - 0.5 + rows.start, (cell[1] + 0.5) * factor - 0.5 + cols.start
 
 

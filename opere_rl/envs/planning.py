@@ -39,12 +39,38 @@ def disc(radius_cells: int) -> np.ndarray:
     return offsets[:, None] ** 2 + offsets[None, :] ** 2 <= radius_cells**2
 
 
+def disc_rectangles(radius_cells: int) -> list[tuple[int, int]]:
+    """The (half height, half width) of centred rectangles whose union is :func:`disc`.
+
+    Row offset k reaches half width w(k) = ⌊√(r² − k²)⌋, which falls with k, so the
+    rectangle |row| ≤ k, |col| ≤ w(k) holds every row |i| ≤ k of the disc's columns
+    |j| ≤ w(k); one rectangle per distinct w (the tallest) covers the disc.
+    """
+    widths = [math.isqrt(radius_cells**2 - k * k) for k in range(radius_cells + 1)]
+    return [(k, w) for k, w in enumerate(widths) if k == radius_cells or widths[k + 1] != w]
+
+
 def inflate(occupied: np.ndarray, radius_cells: int) -> np.ndarray:
-    """bool [H, W]: ``occupied`` [H, W] grown by a disc of ``radius_cells`` (0 returns a copy)."""
+    """bool [H, W]: ``occupied`` [H, W] grown by a disc of ``radius_cells`` (0 returns a copy).
+
+    Equal to ``ndimage.binary_dilation(occupied, disc(r))`` (cells past the edge
+    are free), computed as the union of the dilations by :func:`disc_rectangles`,
+    each two separable 1-D maximum filters.
+    """
     occupied = np.asarray(occupied, dtype=bool)
+    if radius_cells < 0:
+        raise ValueError(f"radius_cells must be >= 0, got {radius_cells}")
     if radius_cells == 0:
         return occupied.copy()
-    return ndimage.binary_dilation(occupied, structure=disc(radius_cells))
+    cells = occupied.view(np.uint8)
+    grown = np.zeros_like(cells)
+    for half_height, half_width in disc_rectangles(radius_cells):
+        rectangle = cells
+        for axis, half in ((0, half_height), (1, half_width)):
+            if half:
+                rectangle = ndimage.maximum_filter1d(rectangle, 2 * half + 1, axis=axis, mode="constant")
+        np.maximum(grown, rectangle, out=grown)
+    return grown.view(bool)
 
 
 def octile(a: Cell, b: Cell) -> float:
@@ -111,19 +137,17 @@ def _search(free: list[bool], width: int, source: int, target: int, diagonal: bo
     goal_row, goal_col = divmod(target, width)
     diag_step = _SQRT2 - 2.0 if diagonal else 0.0
 
-    def heuristic(flat: int) -> float:
-        row, col = divmod(flat, width)
-        dr, dc = abs(row - goal_row), abs(col - goal_col)
-        return dr + dc + diag_step * (dr if dr < dc else dc)
-
     cost = [math.inf] * len(free)
     cost[source] = 0.0
     came_from = {source: source}
     closed = bytearray(len(free))
-    h0 = heuristic(source)
+    row, col = divmod(source, width)
+    dr, dc = abs(row - goal_row), abs(col - goal_col)
+    h0 = dr + dc + diag_step * (dr if dr < dc else dc)  # the heuristic, inlined here and below (it is the hot loop)
     frontier = [(round(h0, _TIE_DECIMALS), h0, source)]
+    pop, push = heapq.heappop, heapq.heappush
     while frontier:
-        _, _, current = heapq.heappop(frontier)
+        _, _, current = pop(frontier)
         if current == target:
             return came_from
         if closed[current]:
@@ -136,8 +160,10 @@ def _search(free: list[bool], width: int, source: int, target: int, diagonal: bo
             if new_cost < cost[neighbour] and free[neighbour] and free[current + side_a] and free[current + side_b]:
                 cost[neighbour] = new_cost
                 came_from[neighbour] = current
-                h = heuristic(neighbour)
-                heapq.heappush(frontier, (round(new_cost + h, _TIE_DECIMALS), h, neighbour))
+                row, col = divmod(neighbour, width)
+                dr, dc = abs(row - goal_row), abs(col - goal_col)
+                h = dr + dc + diag_step * (dr if dr < dc else dc)
+                push(frontier, (round(new_cost + h, _TIE_DECIMALS), h, neighbour))
     return None
 
 

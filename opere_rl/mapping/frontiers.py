@@ -81,7 +81,7 @@ def frontier_pieces(frontier: np.ndarray, *, min_cells: int = 5, max_piece_cells
     (row-major order of the clusters' first cells), then along the cut.
     """
     labels, count = ndimage.label(frontier, structure=_EIGHT_NEIGHBOURS)
-    rows, cols = np.nonzero(labels)
+    rows, cols = np.nonzero(frontier)  # the labelled cells, in the same row-major order
     cluster = labels[rows, cols] - 1
     sizes = np.bincount(cluster, minlength=count)
     keep = sizes[cluster] >= min_cells

@@ -208,9 +208,10 @@ class OccupancyGrid:
         seen[hit_cells] = True
         if camera_fov_rad is not None:
             used = usable_beams(ranges, scan.range_min, scan.range_max)
-            in_view = (np.abs(wrap_angle(angles[used])) <= camera_fov_rad / 2 + 1e-9)[cells.ray]
-            reach = np.hypot(cells.col + 0.5 - beams.u0[cells.ray], cells.row + 0.5 - beams.v0[cells.ray])
-            self.camera_seen.reshape(-1)[flat[in_view & (reach * self.resolution <= camera_range_m)]] = True
+            in_view = np.flatnonzero((np.abs(wrap_angle(angles[used])) <= camera_fov_rad / 2 + 1e-9)[cells.ray])
+            ray = cells.ray[in_view]
+            reach = np.hypot(cells.col[in_view] + 0.5 - beams.u0[ray], cells.row[in_view] + 0.5 - beams.v0[ray])
+            self.camera_seen.reshape(-1)[flat[in_view[reach * self.resolution <= camera_range_m]]] = True
 
     def integrate_camera_frustum(self, pose: Pose2D, fov_rad: float, range_m: float, *, rays: int | None = None) -> None:
         """Mark camera coverage by casting the frustum through this grid's own map.

@@ -76,14 +76,18 @@ def map_image(
     classes = np.zeros(ahead.shape, dtype=np.uint8)
     if grid.shape[0]:
         view = view or local_view(grid, pose.x, pose.y, extent_m / np.sqrt(2) + grid.resolution)
-        window = cell_classes(grid, view)
+        # A ring of unknown (class 0) around the window: samples outside it clip onto the ring.
+        window = np.pad(cell_classes(grid, view), 1)
+        height, width = window.shape
         cos, sin = np.cos(pose.yaw) / grid.resolution, np.sin(pose.yaw) / grid.resolution
         u0, v0 = grid.world_to_cell_units(pose.x, pose.y)
-        col = np.floor(u0 - view.cols.start + cos * ahead - sin * left).astype(np.int64)
-        row = np.floor(v0 - view.rows.start + sin * ahead + cos * left).astype(np.int64)
-        inside = (row >= 0) & (row < window.shape[0]) & (col >= 0) & (col < window.shape[1])
-        classes[inside] = window[row[inside], col[inside]]
-    pooled = classes.reshape(size, subsamples, size, subsamples).max(axis=(1, 3))
+        col = (np.floor(u0 - view.cols.start + cos * ahead - sin * left) + 1).clip(0, width - 1).astype(np.int64)
+        row = (np.floor(v0 - view.rows.start + sin * ahead + cos * left) + 1).clip(0, height - 1).astype(np.int64)
+        classes = window.ravel().take(row * width + col)
+    pooled = classes[::subsamples, ::subsamples].copy()
+    for dr in range(subsamples):
+        for dc in range(subsamples):
+            np.maximum(pooled, classes[dr::subsamples, dc::subsamples], out=pooled)
     return np.ascontiguousarray(_PALETTE[pooled].transpose(2, 0, 1))
 
 
@@ -136,7 +140,7 @@ class ExplorationMapper:
     def coverage(self) -> np.ndarray:
         """float32 [3]: camera-observed cells C, LiDAR-observed cells L, objects O."""
         grid = self.grid
-        return np.array([grid.camera_seen.sum(), grid.lidar_seen.sum(), len(self.objects)], dtype=np.float32)
+        return np.array([np.count_nonzero(grid.camera_seen), np.count_nonzero(grid.lidar_seen), len(self.objects)], dtype=np.float32)
 
     def observation(self, pose: Pose2D, *, candidates: bool = True) -> dict[str, np.ndarray]:
         """The map part of a state at ``pose``: ``pose``, ``coverage``,
