@@ -71,6 +71,26 @@ def test_exploring_gains_coverage_and_ends_when_no_frontier_remains(env):
         assert not observation[keys.CANDIDATE_MASK].any() and infos[-1]["lidar_coverage"] > 0.8
 
 
+@pytest.mark.parametrize("world", ["corridor", "cave"])
+def test_the_known_map_agrees_with_the_true_world_cell_for_cell(world):
+    """The simulated LiDAR's returns land on the walls they hit: every cell the map
+    believes occupied is a wall of the world, every cell it believes free is free."""
+    env = ExplorationEnv(world)
+    observation, _ = env.reset(seed=0)
+    policy, rng = FrontierPolicy(), np.random.default_rng(0)
+    for _ in range(25):
+        observation, *_ = env.step(policy(observation, rng))
+    grid, truth = env.sensors.mapper.grid, env.world
+    assert np.allclose(grid.resolution, truth.resolution)
+    for believed, true_layer in ((grid.occupied(), truth.occupied), (grid.free(), truth.free)):
+        rows, cols = np.nonzero(believed)
+        x, y = grid.cell_centres(rows, cols)
+        true_rows = np.floor((y - truth.origin[1]) / truth.resolution).astype(int)
+        true_cols = np.floor((x - truth.origin[0]) / truth.resolution).astype(int)
+        assert len(rows) > 100
+        assert true_layer[true_rows, true_cols].all()
+
+
 def test_a_snapshot_replays_identically(env):
     observation, _ = env.reset(seed=2)
     policy = NearestFrontierPolicy()

@@ -85,6 +85,20 @@ def test_a_ray_into_a_wall_frees_the_cells_before_it_and_hits_the_wall_cell():
     assert grid.occupied().sum() == 1 and grid.free().sum() == 10
 
 
+@pytest.mark.parametrize("yaw", [0.0, np.pi, np.pi / 2, -np.pi / 2, np.pi / 4])
+def test_a_return_on_a_cell_boundary_hits_the_cell_beyond_it(yaw):
+    """A wall face lies on a cell boundary: the reading ending there marks the struck cell, not the one before."""
+    grid = OccupancyGrid(0.1)
+    pose = Pose2D(0.0, 0.05, 0.05, yaw)
+    # From the cell centre, 0.45 m to the 5th boundary along an axis; along the diagonal, to the corner 5 cells out.
+    distance = 0.45 * (np.sqrt(2.0) if yaw == np.pi / 4 else 1.0)
+    grid.integrate_scan(scan([distance]), pose)
+    end = np.array([0.05, 0.05]) + (distance + 0.05 * (np.sqrt(2.0) if yaw == np.pi / 4 else 1.0)) * np.array([np.cos(yaw), np.sin(yaw)])
+    row, col = _cell(grid, *end)  # the centre of the cell past the boundary
+    assert grid.log_odds[row, col] == pytest.approx(HIT)
+    assert grid.occupied().sum() == 1
+
+
 def test_each_cell_changes_once_per_scan_and_a_hit_beats_a_pass():
     grid = OccupancyGrid(0.1)
     # Beam 0 ends at 0.5 m (cell 5); beam 1, almost parallel, passes cell 5 and ends at cell 10.

@@ -21,6 +21,11 @@ from opere_rl.io.stream import LaserScan, Pose2D
 from opere_rl.mapping.raycast import RayCells, first_blocked_prefix, traverse
 
 
+#: Metres a hit's end point lies past its range (see :meth:`OccupancyGrid.beam_segments`):
+#: far above the rounding error of a beam's end in cell units, far below a cell.
+HIT_DEPTH_M = 1e-6
+
+
 @dataclass(frozen=True)
 class LogOddsModel:
     """Inverse sensor model of the laser, in log-odds."""
@@ -146,6 +151,9 @@ class OccupancyGrid:
         every beam; a beam cut short ends without a hit. ``no_return_free_m``
         shortens only the +inf beams (Cartographer's missing-data ray length):
         real scanners also report "no return" at glass and black surfaces.
+        A hit ends :data:`HIT_DEPTH_M` past its range, so a return on a cell
+        boundary (a wall's face in a grid world) marks the cell beyond it, the
+        one the beam struck, not the free cell in front.
 
         Args:
             ranges, angles: float [B] readings and their angles in the robot frame.
@@ -159,6 +167,7 @@ class OccupancyGrid:
         if max_range is not None:
             hit = hit & (length <= max_range)
             length = np.minimum(length, max_range)
+        length = np.where(hit, length + HIT_DEPTH_M, length)
         x1 = pose.x + length * np.cos(heading)
         y1 = pose.y + length * np.sin(heading)
         self.ensure_contains(
