@@ -123,7 +123,7 @@ def astar(traversable: np.ndarray, start: Cell, goal: Cell, *, diagonal: bool = 
     # A blocked border of one cell removes every bounds check from the loop.
     padded = np.pad(traversable, 1, constant_values=False)
     width = padded.shape[1]
-    free = padded.ravel().tolist()
+    free = padded.tobytes()  # indexing bytes gives 0/1 ints, as fast as a list and made by one copy
     source, target = (start[0] + 1) * width + start[1] + 1, (goal[0] + 1) * width + goal[1] + 1
     came_from = _search(free, width, source, target, diagonal)
     if came_from is None:
@@ -131,7 +131,7 @@ def astar(traversable: np.ndarray, start: Cell, goal: Cell, *, diagonal: bool = 
     return [(flat // width - 1, flat % width - 1) for flat in _unwind(came_from, target)]
 
 
-def _search(free: list[bool], width: int, source: int, target: int, diagonal: bool) -> dict[int, int] | None:
+def _search(free: bytes, width: int, source: int, target: int, diagonal: bool) -> dict[int, int] | None:
     """The A* loop on a flat padded grid: each reached cell's predecessor, or None if ``target`` is unreachable."""
     moves = _moves(width) if diagonal else _moves(width)[: len(_STRAIGHT)]
     goal_row, goal_col = divmod(target, width)
