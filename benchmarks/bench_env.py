@@ -13,7 +13,9 @@ beams) with a FrontierPolicy:
 - a worker's env: building it from its constructor arguments against a pickle
   round trip of the env (what :func:`ground_truth_values` sends);
 - rollouts/s of :func:`ground_truth_values` with 1 and 2 processes on the same
-  states and seeds, and the ratio; and the time of a tiny call with a pool,
+  states and seeds, and the ratio;
+- episode generation, :func:`simulate_dataset` (simulate, log to MCAP, read
+  back, build the dataset) of the same episodes with 1 and 2 processes, and the ratio; and the time of a tiny call with a pool,
   the first (which starts the forkserver: it imports the library once) and a
   later one (the per-call cost of a pool);
 - the machine's parallel capacity at the time: two independent step loops in
@@ -37,6 +39,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -227,6 +230,32 @@ def bench_rollouts(n_states: int, n_rollouts: int, max_steps: int, repeats: int)
     return result
 
 
+def bench_simulate(episodes: int, max_steps: int, repeats: int) -> dict[str, Any]:
+    """Episodes/s of :func:`simulate_dataset` (simulate, write MCAP, read back, build the dataset) with 1 and 2 processes."""
+    import tempfile
+
+    from opere_rl.envs import BehaviourPolicy, ExplorationEnv
+    from opere_rl.envs.simulate import simulate_dataset
+
+    env, policy = ExplorationEnv(max_steps=max_steps), BehaviourPolicy(0)
+    result: dict[str, Any] = {"episodes": episodes, "max_steps": max_steps, "repeats": repeats}
+    with tempfile.TemporaryDirectory() as work:
+        simulate_dataset(env, policy, Path(work) / "warm", episodes=2, processes=2, progress=False)  # starts the forkserver
+
+        def timed(processes: int) -> tuple[float, int]:
+            start = time.perf_counter()
+            out = simulate_dataset(env, policy, Path(work) / "sim", episodes=episodes, processes=processes, overwrite=True, progress=False)
+            return time.perf_counter() - start, out.steps
+
+        for processes in (1, 2):
+            runs = [timed(processes) for _ in range(repeats)]
+            seconds = statistics.median(s for s, _ in runs)
+            result[f"seconds_{processes}p"] = seconds
+            result[f"steps_per_s_{processes}p"] = runs[0][1] / seconds
+    result["scaling_2p_over_1p"] = result["seconds_1p"] / result["seconds_2p"]
+    return result
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a few seconds: fewer steps, states and rollouts")
@@ -235,11 +264,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     steps, repeats = (30, 3) if args.quick else (200, 5)
     n_states, n_rollouts, max_steps, rollout_repeats = (2, 4, 8, 1) if args.quick else (4, 8, 25, 3)
+    sim_episodes, sim_steps, sim_repeats = (2, 10, 1) if args.quick else (4, 100, 3)
     report = {
         "machine_at_start": describe_machine(),
         "env_steps": bench_steps(steps, repeats),
         "worker_env": bench_worker_env(),
         "ground_truth_rollouts": bench_rollouts(n_states, n_rollouts, max_steps, rollout_repeats),
+        "simulate_dataset": bench_simulate(sim_episodes, sim_steps, sim_repeats),
         "parallel_capacity": bench_parallel_capacity(steps),
         "load_average_1min_at_end": os.getloadavg()[0],
     }

@@ -120,7 +120,7 @@ def _simulate(args: argparse.Namespace) -> None:
     policies = {"behaviour": BehaviourPolicy(args.seed), "target": TargetPolicy(), "nearest": NearestFrontierPolicy()}
     result = simulate_dataset(
         env, policies[args.policy], args.out, episodes=args.episodes, seed=args.seed,
-        gamma=args.gamma, overwrite=args.overwrite, progress=not args.quiet,
+        gamma=args.gamma, overwrite=args.overwrite, processes=args.processes, progress=not args.quiet,
     )
     mean = sum(result.returns) / len(result.returns)
     print(f"{args.episodes} episodes ({result.steps} steps) of the {args.policy} policy in {env.world.name}; mean return {mean:.2f}")
@@ -177,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--max-steps", type=positive_int, default=600, help="steps of 0.5 s per episode")
     simulate.add_argument("--gamma", type=discount, default=1.0, help="discount of the stored MC returns")
     simulate.add_argument("--out", required=True, help="folder for logs/ and dataset/")
+    simulate.add_argument("--processes", type=positive_int, default=1, help="episodes simulated in parallel (same output)")
     simulate.add_argument("--overwrite", action="store_true")
     simulate.set_defaults(run=_simulate)
 

@@ -166,6 +166,19 @@ def test_simulate_writes_one_log_per_episode_and_a_dataset_read_from_them(tmp_pa
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
+def test_simulate_in_two_processes_writes_the_same_logs_and_dataset_as_one(tmp_path):
+    common = ("simulate", "--world", "cave", "--episodes", "3", "--max-steps", "8", "--seed", "5")
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    assert run_cli(*common, "--out", str(serial)).returncode == 0
+    result = run_cli(*common, "--processes", "2", "--out", str(parallel))
+    assert result.returncode == 0, result.stderr
+    for name in ("episode_0000.mcap", "episode_0001.mcap", "episode_0002.mcap"):
+        assert (parallel / "logs" / name).read_bytes() == (serial / "logs" / name).read_bytes()
+    one, two = load_dataset(serial / "dataset")[:], load_dataset(parallel / "dataset")[:]
+    assert one.shape == two.shape == (24,)
+    assert (one == two).all()
+
+
 @pytest.mark.parametrize(
     "args",
     [
@@ -174,6 +187,7 @@ def test_simulate_writes_one_log_per_episode_and_a_dataset_read_from_them(tmp_pa
         ("ingest", "x.mcap", "--out", "d", "--gamma", "1.5"),
         ("simulate", "--episodes", "0", "--out", "d"),
         ("simulate", "--max-steps", "0", "--out", "d"),
+        ("simulate", "--processes", "0", "--out", "d"),
     ],
 )
 def test_bad_arguments_are_usage_errors_not_tracebacks(tmp_path, args):

@@ -8,20 +8,15 @@ candidate and following ``policy`` after it, and picks the best.
 Rollout ``j`` of state ``i`` samples its actions with a numpy Generator seeded
 by ``(seed, i, j)``, and the simulator is deterministic given a snapshot, so the
 numbers depend on neither the number of processes nor the order rollouts run
-in. Rollouts are spread over worker processes (the "forkserver" start method
-where available, else "spawn": torch and fork can deadlock); each worker gets a
-pickled copy of the env (cheaper than rebuilding it: the world comes with it)
-and of the policy, and runs torch on one thread. As with any multiprocessing
-start method but fork, a script that uses ``processes > 1`` must call it under
-``if __name__ == "__main__":``; the first pool of a process starts the
-forkserver (a few seconds: it imports the library once), later pools start in
-a fraction of a second.
+in. Rollouts are spread over worker processes (:mod:`opere_rl.envs.workers`:
+call it under ``if __name__ == "__main__":`` with ``processes > 1``); each
+worker gets a pickled copy of the env (cheaper than rebuilding it: the world
+comes with it) and of the policy, and runs torch on one thread.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
 import pickle
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -33,6 +28,7 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import CandidatePolicy
+from opere_rl.envs.workers import init_torch_worker, pool_context
 
 #: Tasks per worker process to aim for, so that workers finish together.
 TASKS_PER_PROCESS = 4
@@ -107,9 +103,7 @@ _ROLLER: _Roller | None = None  # a worker process's roller
 
 
 def _init_worker(*args: Any) -> None:
-    import torch
-
-    torch.set_num_threads(1)
+    init_torch_worker()
     global _ROLLER
     _ROLLER = _Roller(*args)
 
@@ -129,22 +123,13 @@ def _tasks(states: Sequence[dict[str, Any]], n_rollouts: int, processes: int) ->
     ]
 
 
-def _context() -> multiprocessing.context.BaseContext:
-    """"forkserver" with this module preloaded (workers start without re-importing torch), else "spawn"."""
-    if "forkserver" not in multiprocessing.get_all_start_methods():
-        return multiprocessing.get_context("spawn")
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload([__name__])  # takes effect when the server first starts
-    return context
-
-
 def _results(roller_args: tuple, tasks: list[_Task], processes: int) -> Iterator[tuple[int, tuple[int, ...], list[float]]]:
     """The tasks' results, in this process (``processes`` 1) or over a pool of workers, in any order."""
     if processes == 1:
         roller = _Roller(*roller_args)
         yield from map(roller.run, tasks)
         return
-    with _context().Pool(processes, initializer=_init_worker, initargs=roller_args) as pool:
+    with pool_context().Pool(processes, initializer=_init_worker, initargs=roller_args) as pool:
         yield from pool.imap_unordered(_run_in_worker, tasks)
 
 

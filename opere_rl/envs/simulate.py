@@ -4,18 +4,23 @@ offline dataset exactly as a real log is (``opere-rl simulate`` and the recipes)
 from __future__ import annotations
 
 import os
+import pickle
 import shutil
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
+from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from opere_rl.data import build_dataset
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import BehaviourPolicy, CandidatePolicy
 from opere_rl.envs.rollout import candidate_policy, run_episode
+from opere_rl.envs.workers import init_torch_worker, pool_context
 from opere_rl.errors import OpereError
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import McapSensorWriter
@@ -36,6 +41,53 @@ class Simulation:
     returns: tuple[float, ...]
 
 
+class _EpisodeSimulator:
+    """Runs episode ``i`` of a simulation (and reads its log back) in its own copy of the env and policy."""
+
+    def __init__(self, env_bytes: bytes, policy_bytes: bytes, seed: int, logs: Path):
+        self.env: ExplorationEnv = pickle.loads(env_bytes)
+        self.policy: CandidatePolicy = pickle.loads(policy_bytes)
+        self.seed, self.logs = seed, logs
+
+    def run(self, index: int) -> tuple[str, float, list[TensorDictBase]]:
+        """Episode ``index`` to ``logs/episode_NNNN.mcap``: (file name, return, its episodes read back from the file)."""
+        if isinstance(self.policy, BehaviourPolicy):
+            self.policy.reset(index)  # the behaviour policy's weights change every episode
+        name = f"episode_{index:04d}.mcap"
+        with McapSensorWriter(self.logs / name) as writer:
+            episode = run_episode(self.env, candidate_policy(self.policy), seed=episode_seed(self.seed, index), episode=index, writer=writer)
+        options = self.env.trajectory_options
+        read_back = list(
+            iter_log_episodes(
+                self.logs / name, first_episode=index, camera_size=options.camera_size,
+                reward_weights=options.reward_weights, mapping=options.mapping,
+            )
+        )
+        return name, float(episode["next", "reward"].sum()), read_back
+
+
+_SIMULATOR: _EpisodeSimulator | None = None  # a worker process's simulator
+
+
+def _init_worker(*args: Any) -> None:
+    init_torch_worker()
+    global _SIMULATOR
+    _SIMULATOR = _EpisodeSimulator(*args)
+
+
+def _run_in_worker(index: int) -> tuple[str, float, list[TensorDictBase]]:
+    return _SIMULATOR.run(index)
+
+
+def _episodes(args: tuple, episodes: int, processes: int) -> Iterator[tuple[str, float, list[TensorDictBase]]]:
+    """Each episode's result in episode order, simulated here (``processes`` 1) or over a pool of workers."""
+    if processes == 1:
+        yield from map(_EpisodeSimulator(*args).run, range(episodes))
+        return
+    with pool_context().Pool(processes, initializer=_init_worker, initargs=args) as pool:
+        yield from pool.imap(_run_in_worker, range(episodes))
+
+
 def simulate_dataset(
     env: ExplorationEnv,
     policy: CandidatePolicy,
@@ -45,6 +97,7 @@ def simulate_dataset(
     seed: int = 0,
     gamma: float = 1.0,
     overwrite: bool = False,
+    processes: int = 1,
     progress: bool = True,
 ) -> Simulation:
     """Run ``episodes`` episodes of ``policy`` in ``env`` and write ``out/logs/episode_NNNN.mcap`` and ``out/dataset``.
@@ -52,9 +105,15 @@ def simulate_dataset(
     Episode ``i`` starts from ``env.reset(seed=episode_seed(seed, i))``; a
     :class:`~opere_rl.envs.BehaviourPolicy` redraws its weights per episode
     (``policy.reset(i)``). The dataset is built from the logs (not from the
-    rollouts), so it is what a user ingesting those logs gets. ``out`` appears
-    whole or not at all.
+    rollouts), so it is what a user ingesting those logs gets. Each episode is
+    a function of ``seed`` and its index alone, so ``processes`` > 1 (a pool of
+    workers, each simulating an episode, then reading its log back; see
+    :mod:`opere_rl.envs.workers`) writes the same files and dataset as one
+    process. ``env`` and ``policy`` are copied (pickled), never stepped. ``out``
+    appears whole or not at all.
     """
+    if episodes < 1 or processes < 1:
+        raise ValueError(f"episodes and processes must be >= 1, got {episodes} and {processes}")
     out = Path(out).absolute()
     if out.exists() and not overwrite:
         raise OpereError("already exists (pass --overwrite to replace it)", out)
@@ -63,26 +122,18 @@ def simulate_dataset(
     try:
         (work / "logs").mkdir()
         names, returns = [], []
-        with tqdm(range(episodes), desc=f"simulate {env.world.name}", unit="episode", disable=not progress, leave=False) as bar:
-            for index in bar:
-                if isinstance(policy, BehaviourPolicy):
-                    policy.reset(index)  # the behaviour policy's weights change every episode
-                name = f"episode_{index:04d}.mcap"
-                with McapSensorWriter(work / "logs" / name) as writer:
-                    episode = run_episode(env, candidate_policy(policy), seed=episode_seed(seed, index), episode=index, writer=writer)
-                names.append(name)
-                returns.append(float(episode["next", "reward"].sum()))
-                bar.set_postfix_str(f"{episode.shape[0]} steps, return {returns[-1]:.1f}")
-        options = env.trajectory_options
-        read_back = (
-            episode
-            for index, name in enumerate(names)
-            for episode in iter_log_episodes(
-                work / "logs" / name, first_episode=index, camera_size=options.camera_size,
-                reward_weights=options.reward_weights, mapping=options.mapping,
-            )
-        )
-        buffer = build_dataset(read_back, work / "dataset", gamma=gamma)
+        args = (pickle.dumps(env), pickle.dumps(policy), int(seed), work / "logs")
+
+        def read_back() -> Iterator[TensorDictBase]:
+            with tqdm(total=episodes, desc=f"simulate {env.world.name}", unit="episode", disable=not progress, leave=False) as bar:
+                for name, value, episode_parts in _episodes(args, episodes, min(processes, episodes)):
+                    names.append(name)
+                    returns.append(value)
+                    bar.update()
+                    bar.set_postfix_str(f"{sum(len(e) for e in episode_parts)} steps, return {value:.1f}")
+                    yield from episode_parts
+
+        buffer = build_dataset(read_back(), work / "dataset", gamma=gamma)
         steps = len(buffer)
         del buffer
         if out.exists():

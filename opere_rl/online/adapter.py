@@ -150,7 +150,8 @@ class OnlineTDAdapter:
             loss.backward()
             if not self.max_grad_norm:  # only the finiteness check: no rescaling pass
                 grads = [p.grad for p in params if p.grad is not None]
-                norm = torch.nn.utils.get_total_norm(grads) if grads else torch.zeros(())
+                # One C++ loop over the gradients (get_total_norm loops in Python on CPU).
+                norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))) if grads else torch.zeros(())
             else:
                 norm = torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
             if torch.isfinite(norm):
