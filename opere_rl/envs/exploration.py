@@ -178,10 +178,10 @@ class ExplorationEnv(gym.Env):
         if cached_goal is not None and len(cached_path) and np.hypot(*(cached_goal - goal)) < SAME_GOAL_M:
             path, reaches = cached_path, cached_reaches
         else:
-            path, reaches = self._plan(here, goal)
-            if not reaches and _gap(path, here, goal) > UNREACHABLE_RADIUS_M:
+            path, reaches, widen = self._plan(here, goal)
+            if widen and _gap(path, here, goal) > UNREACHABLE_RADIUS_M:
                 # The way round may leave the search box: look at the whole map.
-                path, reaches = self._plan(here, goal, margin_m=float(max(self.world.size_m)))
+                path, reaches, _ = self._plan(here, goal, margin_m=float(max(self.world.size_m)))
         stride = self.speed_mps * self.step_dt_s
         end = path[-1] if len(path) else here
         if not reaches and np.hypot(*(end - here)) < stride and _gap(path, here, goal) > UNREACHABLE_RADIUS_M:
@@ -288,23 +288,28 @@ class ExplorationEnv(gym.Env):
         distance = np.linalg.norm(world_xy[:, None, :] - np.asarray(unreachable)[None, :, :], axis=-1).min(axis=1)
         observation[keys.CANDIDATE_MASK] = observation[keys.CANDIDATE_MASK] & (distance > UNREACHABLE_RADIUS_M)
 
-    def _plan(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin_m: float = PLAN_MARGIN_M) -> tuple[np.ndarray, bool]:
+    def _plan(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin_m: float = PLAN_MARGIN_M) -> tuple[np.ndarray, bool, bool]:
         """float [P, 2] waypoints toward the goal on the known map (empty: no move
-        possible), and whether they reach the goal itself.
+        possible), whether they reach the goal itself, and whether a larger box
+        might: the goal is traversable but not reached, and the start's free space
+        reaches the box's edge. (Frontier goals are mostly not traversable, and then
+        no box reaches them: the path leads to the nearest reachable cell in this one.)
 
         Straight to the goal where the inflated known map is clear along the
         segment. Else A* on known free cells (obstacles inflated by the robot's
         radius) on a grid coarsened to about that radius (a coarse cell is
-        traversable when all its cells are), within the start-goal box grown
-        by ``margin_m``; where the goal lies outside the start's
-        connected free space (frontier cells hug walls and unknown space), the
-        path leads to the reachable cell nearest to it.
+        traversable when all its cells are; blocks aligned to the grid's own),
+        within the start-goal box grown by ``margin_m``; where the goal lies
+        outside the start's connected free space (frontier cells hug walls and
+        unknown space), the path leads to the reachable cell nearest to it.
         """
         grid = self._state["sensors"].mapper.grid
         margin = margin_m + self.robot_radius_m
         low, high = np.minimum(start_xy, goal_xy) - margin, np.maximum(start_xy, goal_xy) + margin
-        rows, cols = grid.window((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, float(np.max(high - low)) / 2)
         radius = int(np.ceil(self.robot_radius_m / grid.resolution))
+        factor = 2 if radius >= 2 else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
+        rows, cols = grid.window((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, float(np.max(high - low)) / 2)
+        rows, cols = slice(rows.start - rows.start % factor, rows.stop), slice(cols.start - cols.start % factor, cols.stop)
         log_odds = grid.log_odds[rows, cols]
         free = log_odds < grid.model.free_below
         traversable = free & ~inflate(log_odds > grid.model.occupied_above, radius)
@@ -312,24 +317,27 @@ class ExplorationEnv(gym.Env):
         su, sv, gu, gv = su - cols.start, sv - rows.start, gu - cols.start, gv - rows.start
         height, width = traversable.shape
         if not (0 <= sv < height and 0 <= su < width and 0 <= gv < height and 0 <= gu < width):
-            return np.zeros((0, 2)), False
+            return np.zeros((0, 2)), False, True
         start, goal = (int(sv), int(su)), (int(gv), int(gu))
         line = traverse(np.array([su]), np.array([sv]), np.array([gu]), np.array([gv]))
         clear = traversable.copy()
         clear[start] = clear[goal] = True
         if clear[line.row, line.col].all():
-            return goal_xy.reshape(1, 2), True
-        factor = 2 if radius >= 2 else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
+            return goal_xy.reshape(1, 2), True, False
         coarse = _coarsen(traversable, factor)
         coarse_start, coarse_goal = (start[0] // factor, start[1] // factor), (goal[0] // factor, goal[1] // factor)
         coarse[coarse_start] = True
         component = _component(coarse, coarse_start)
-        if component.sum() < 4:  # hemmed in by inflated walls: plan on plain free space to get out
+        if np.count_nonzero(component) < 4:  # hemmed in by inflated walls: plan on plain free space to get out
             factor, coarse = 1, free.copy()
             coarse_start, coarse_goal = start, goal
             coarse[coarse_start] = True
             component = _component(coarse, coarse_start)
+        # Near the box's edge the inflation misses walls outside it; farther in, the box sees what the whole map does.
+        open_sides = (rows.start > 0, rows.stop < grid.shape[0], cols.start > 0, cols.stop < grid.shape[1])
+        confined = _clear_of_sides(component, -(-(radius + 1) // factor) + 1, open_sides)
         reaches = bool(component[coarse_goal])
+        widen = not reaches and bool(coarse[coarse_goal]) and not confined
         if not reaches:
             r, c = np.nonzero(component)
             nearest = int(np.argmin((r - coarse_goal[0]) ** 2 + (c - coarse_goal[1]) ** 2))
@@ -337,9 +345,9 @@ class ExplorationEnv(gym.Env):
             goal_xy = np.array(grid.cell_centres(*_coarse_centre(coarse_goal, factor, rows, cols)))
         cells = astar(coarse, coarse_start, coarse_goal)
         if cells is None:
-            return np.zeros((0, 2)), False
+            return np.zeros((0, 2)), False, widen
         waypoints = np.stack(grid.cell_centres(*_coarse_centre(np.array(cells[1:-1]).reshape(-1, 2).T, factor, rows, cols)), axis=1)
-        return np.vstack([waypoints, np.reshape(goal_xy, (1, 2))]).astype(np.float64), reaches
+        return np.vstack([waypoints, np.reshape(goal_xy, (1, 2))]).astype(np.float64), reaches, widen
 
     def _info(self) -> dict[str, Any]:
         state = self._state
@@ -390,6 +398,15 @@ def _coarsen(traversable: np.ndarray, factor: int) -> np.ndarray:
         for dc in range(factor):
             coarse &= padded[dr::factor, dc::factor]
     return coarse
+
+
+def _clear_of_sides(mask: np.ndarray, band: int, sides: tuple[bool, bool, bool, bool]) -> bool:
+    """Whether ``mask`` [H, W] has no True cell within ``band`` cells of the chosen sides (top, bottom, left, right)."""
+    top, bottom, left, right = sides
+    return not (
+        (top and mask[:band].any()) or (bottom and mask[-band:].any())
+        or (left and mask[:, :band].any()) or (right and mask[:, -band:].any())
+    )
 
 
 def _component(traversable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
