@@ -18,6 +18,9 @@ Measures, in one run:
 - the thread count matters most on a shared machine: with a co-tenant busy,
   libgomp's spin-waiting makes 2 threads many times slower than 1
   (``OMP_WAIT_POLICY=PASSIVE``, set before Python starts, avoids the collapse).
+- fast paths at 64 px, each against its baseline in the same run: channels_last
+  for a training step and an online step; prediction (batch 1 and 64) under
+  ``no_grad``, ``inference_mode`` and bf16 autocast.
 - with ``--compile``: the optimised step with ``torch.compile``'d members
   (inductor, cold cache; the compile time, with the first two steps, is
   reported apart: minutes on 2 cores, for a ~10% faster step).
@@ -115,9 +118,11 @@ def round_robin(
 # ----------------------------------------------------------------------------- training
 
 
-def training_job(px: int, members: int, vectorize: str, batch: int) -> Callable[[], None]:
+def training_job(px: int, members: int, vectorize: str, batch: int, channels_last: bool = False) -> Callable[[], None]:
     torch.manual_seed(0)
     net = MinEnsembleValue(DualEncoderValueNet(), num_members=members, vectorize=vectorize, seed=0).train()
+    if channels_last:
+        net.to(memory_format=torch.channels_last)
     loss = MCValueLoss(net)
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-4, fused=True)
     data = TensorDict(
@@ -292,6 +297,67 @@ def bench_compile(sizes: dict[int, int]) -> list[dict]:
     return rows
 
 
+# ----------------------------------------------------------------------------- fast paths
+
+
+def _ratio_rows(section: str, px: int, times: dict[str, list[float]], baseline: str, unit_scale: float = 1000.0) -> list[dict]:
+    """One row per configuration: median and p99 ms, and the baseline's median over its median (> 1: faster)."""
+    rows = []
+    for name, ts in times.items():
+        row = {
+            "section": section,
+            "px": px,
+            "config": name,
+            "n": len(ts),
+            "median_ms": unit_scale * statistics.median(ts),
+            "p99_ms": unit_scale * quantile(ts, 0.99),
+            "speedup_vs_" + baseline.replace(" ", "_"): statistics.median(times[baseline]) / statistics.median(ts),
+        }
+        rows.append(row)
+        print(f"fast path {section:22s} {px:3d}px {name:28s} {row['median_ms']:7.1f} ms  x{row['speedup_vs_' + baseline.replace(' ', '_')]:.2f}")
+    return rows
+
+
+def bench_fast_paths(px: int, iters: int, batch: int, budget_s: float) -> list[dict]:
+    """channels_last (training step and online step), and prediction under no_grad, inference_mode and
+    bf16 autocast, each against its baseline, round-robin, 1 thread."""
+    rows = []
+    contiguous, channels_last = training_job(px, 2, "loop", batch), training_job(px, 2, "loop", batch, channels_last=True)
+    times = round_robin({"contiguous": (1, contiguous), "channels_last": (1, channels_last)}, iters, warmup=1, budget_s=budget_s)
+    rows += _ratio_rows(f"training batch {batch}", px, times, "contiguous")
+
+    step = transition(px)
+    eager = make_adapter(px, {"fused": True}, "loop")
+    last = make_adapter(px, {"fused": True}, "loop")
+    last.module.to(memory_format=torch.channels_last)
+    times = round_robin(
+        {"contiguous": (1, lambda: eager.step(step)), "channels_last": (1, lambda: last.step(step))}, 4 * iters, warmup=2, budget_s=budget_s
+    )
+    rows += _ratio_rows("online step", px, times, "contiguous")
+
+    torch.manual_seed(0)
+    module = MinEnsembleValue(DualEncoderValueNet(), num_members=2, seed=0).eval()
+    for size in (1, 64):
+        data = TensorDict(pixels=images((size,), px), map_image=images((size,), px), batch_size=[size])
+
+        def no_grad() -> None:
+            with torch.no_grad():
+                module(data.copy())
+
+        def inference_mode() -> None:
+            with torch.inference_mode():
+                module(data.copy())
+
+        def bf16() -> None:
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                module(data.copy())
+
+        jobs = {"no_grad": (1, no_grad), "inference_mode": (1, inference_mode), "inference_mode + bf16 autocast": (1, bf16)}
+        times = round_robin(jobs, 4 * iters if size == 1 else iters, warmup=2, budget_s=budget_s)
+        rows += _ratio_rows(f"prediction batch {size}", px, times, "no_grad")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, help="write the JSON results here")
@@ -309,6 +375,7 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     result["training"] = bench_training(train_sizes, args.batch, args.train_threads, budget)
     result["online"] = bench_online(online_sizes, budget)
+    result["fast_paths"] = bench_fast_paths(64, 2 if args.quick else 8, args.batch, budget)
     if args.compile:
         result["compile"] = bench_compile({64: 20} if not args.quick else {64: 5})
     result["machine"]["load_average_1min_at_end"] = os.getloadavg()[0]
