@@ -35,6 +35,8 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
+from opere_rl.data.rows import gather_rows
+
 
 @dataclass(frozen=True)
 class OfflineTraining:
@@ -126,7 +128,7 @@ def recalibrate_batchnorm(module: nn.Module, data: TensorDictBase, in_keys: list
         for start in range(0, data.shape[0], batch_size):
             batch = order[start : start + batch_size]
             if batch.numel() > 1:  # BatchNorm cannot normalise a batch of one
-                module(data[batch].select(*in_keys))
+                module(gather_rows(data.select(*in_keys), batch))
     for norm, momentum in zip(norms, momenta):
         norm.momentum = momentum
     module.eval()
@@ -166,7 +168,9 @@ def train_offline(
     Args:
         loss: a loss module; its parameters (network and loss's own) are optimised.
         data: flat [N] steps (in memory or memmap) holding the keys the loss reads;
-            batches are gathered by index, so a memmap dataset is never loaded whole.
+            batches are gathered by index, memmap leaves read from their files
+            (:func:`~opere_rl.data.gather_rows`), so a memmap dataset is never
+            loaded whole and the resident memory stays bounded however large it is.
             Under ``torch.distributed``, the same data on every rank (each reads only its shard's rows).
         training: the budget.
         seed: seeds the batch order.
@@ -196,7 +200,7 @@ def train_offline(
             order = shard(torch.randperm(n, generator=generator), rank, world)
             sums: dict[str, float] = {}
             for b in range(per_epoch):
-                batch = data[order[b * batch_size : (b + 1) * batch_size]]
+                batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size])
                 out = model(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss_"))
                 optimiser.zero_grad(set_to_none=True)

@@ -1,4 +1,5 @@
-"""The offline dataset: memmap-backed TorchRL replay buffers of whole episodes, splits, samplers."""
+"""The offline dataset: memmap-backed TorchRL replay buffers of whole episodes, splits, samplers,
+and reading their rows without keeping them mapped."""
 
 from opere_rl.data.dataset import (
     build_dataset,
@@ -10,10 +11,12 @@ from opere_rl.data.dataset import (
     split_episodes,
     transition_sampler,
 )
+from opere_rl.data.rows import gather_rows
 
 __all__ = [
     "build_dataset",
     "episode_ids",
+    "gather_rows",
     "load_dataset",
     "read_meta",
     "select_episodes",
