@@ -12,7 +12,7 @@ Measures, in one run:
 - online: p50/p99 latency of ``OnlineTDAdapter.step`` on one transition at 64
   and 128 px: the baseline eager configuration (unfused s / s' passes,
   single-tensor Adam, torch's default thread count) against the optimised one
-  (fused (s, s') pass, fused Adam, 1 thread) and the steps in between
+  (fused (s, s') pass, fused Adam over flat parameters, 1 thread) and the steps in between
   (an ablation), all timed round-robin in the same run, with ratios to the
   baseline.
 - the thread count matters most on a shared machine: with a co-tenant busy,
@@ -194,12 +194,14 @@ def transition(px: int) -> TensorDict:
 #: configuration before this work; "optimised" the recommended one.
 def online_configs(px: int) -> dict[str, tuple[int, dict, str]]:
     single_adam = {"foreach": False}
+    unflat = {"flat_parameters": False}
     configs = {
-        "baseline": (DEFAULT_THREADS, {"fused": False, "optimizer_kwargs": single_adam}, "loop"),
-        "baseline 1 thread": (1, {"fused": False, "optimizer_kwargs": single_adam}, "loop"),
-        "+ fused (s,s') 1 thread": (1, {"fused": True, "optimizer_kwargs": single_adam}, "loop"),
-        "+ foreach Adam 1 thread": (1, {"fused": True, "optimizer_kwargs": {"foreach": True}}, "loop"),
-        "optimised": (1, {"fused": True}, "loop"),  # fused pass + fused Adam (the adapter's defaults)
+        "baseline": (DEFAULT_THREADS, {"fused": False, "optimizer_kwargs": single_adam, **unflat}, "loop"),
+        "baseline 1 thread": (1, {"fused": False, "optimizer_kwargs": single_adam, **unflat}, "loop"),
+        "+ fused (s,s') 1 thread": (1, {"fused": True, "optimizer_kwargs": single_adam, **unflat}, "loop"),
+        "+ foreach Adam 1 thread": (1, {"fused": True, "optimizer_kwargs": {"foreach": True}, **unflat}, "loop"),
+        "+ fused Adam 1 thread": (1, {"fused": True, **unflat}, "loop"),
+        "optimised": (1, {"fused": True}, "loop"),  # fused pass + flat parameters + fused Adam (the adapter's defaults)
         "optimised 2 threads": (2, {"fused": True}, "loop"),
         "optimised + vmap": (1, {"fused": True}, "vmap"),
     }

@@ -145,3 +145,26 @@ def test_fused_linear_ensemble_converges_and_skips() -> None:
 def test_fused_needs_eval_mode() -> None:
     with pytest.raises(ValueError, match="train_mode"):
         OnlineTDAdapter(ensemble(), fused=True, train_mode=True)
+
+
+@pytest.mark.parametrize("max_grad_norm", [None, 0.1])
+def test_flat_parameters_give_the_per_tensor_update(max_grad_norm: float | None) -> None:
+    """Adam over one flat view of θ' == Adam over each parameter: same predictions and weights, and
+    gradients still land in the views after a user's ``zero_grad()`` replaced them."""
+    torch.manual_seed(0)
+    offline = MinEnsembleValue(DualEncoderValueNet(hidden=8, inputs=("map_image",)), in_keys=("map_image",), seed=0)
+    kwargs = dict(lr=1e-3, gamma=GAMMA, max_grad_norm=max_grad_norm)
+    flat, per_tensor = OnlineTDAdapter(offline, **kwargs), OnlineTDAdapter(offline, flat_parameters=False, **kwargs)
+    storage = flat._flat.data_ptr()
+    assert all(p.untyped_storage().data_ptr() == storage for p in flat.module.parameters())  # views of one tensor
+    for i in range(5):
+        if i == 2:
+            flat.module.zero_grad(set_to_none=True)
+        step = mobilenet_transition(32, terminated=i == 4, seed=10 + i)
+        torch.testing.assert_close(flat.step(step), per_tensor.step(step), rtol=1e-5, atol=1e-6)
+    for a, b in zip(flat.module.state_dict().values(), per_tensor.module.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(flat._flat.detach(), torch.cat([p.detach().reshape(-1) for p in offline.parameters()]))  # it moved
+    flat.reset()
+    assert all(torch.equal(a, b) for a, b in zip(flat.module.parameters(), offline.parameters()))
+    assert all(p.untyped_storage().data_ptr() == storage for p in flat.module.parameters())

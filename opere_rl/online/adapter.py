@@ -21,6 +21,29 @@ from opere_rl.objectives.value import TD0ValueLoss, _member_values
 DEFAULT_ADAM_KWARGS: dict[str, Any] = {"fused": True}
 
 
+def flatten_parameters(params: list[torch.nn.Parameter]) -> tuple[torch.nn.Parameter, list[torch.Tensor]]:
+    """Make ``params`` views of one flat parameter [P] and their ``.grad`` views of its gradient [P].
+
+    Adam is elementwise, so Adam over the flat parameter is Adam over them all,
+    with one tensor to loop over instead of hundreds (the optimiser's
+    per-tensor Python work is ~3 ms of an online step of a 2-member
+    MobileNetV3 ensemble). Backward accumulates into the gradient views in
+    place. Returns the flat parameter (its ``.grad`` set) and the gradient views.
+    """
+    if len({p.dtype for p in params}) > 1 or len({p.device for p in params}) > 1:
+        raise ValueError("flat parameters need one dtype and one device")
+    flat = torch.nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+    flat.grad = torch.zeros_like(flat)
+    grads, offset = [], 0
+    for param in params:
+        n = param.numel()
+        param.data = flat.data[offset : offset + n].view_as(param)
+        param.grad = flat.grad[offset : offset + n].view_as(param)
+        grads.append(param.grad)
+        offset += n
+    return flat, grads
+
+
 class OnlineTDAdapter:
     """Adapt θ' (a deep copy of an offline value module) by TD(0) on each incoming transition.
 
@@ -50,11 +73,15 @@ class OnlineTDAdapter:
             θ''s own. ``True`` where either does not hold is an error.
         optimizer_kwargs: extra keyword arguments for ``torch.optim.Adam``
             (default :data:`DEFAULT_ADAM_KWARGS`: the fused kernel).
+        flat_parameters: make θ''s parameters views of one flat tensor
+            (:func:`flatten_parameters`) that Adam updates in one go: the same
+            update up to float rounding, ~5 ms less per step here. ``False``:
+            Adam over each parameter tensor.
 
     Speed (one transition, 2-member MobileNetV3 ensemble, 2-core CPU; see
-    ``benchmarks/bench_value.py``): the fused pass and fused Adam make a step
-    about 2x faster than the three-pass, single-tensor-Adam path on the same
-    thread count. Run it with ``torch.set_num_threads(1)``: batch-1 work does
+    ``benchmarks/bench_value.py``): the fused pass, flat parameters and fused
+    Adam make a step about 2x faster than the three-pass, per-tensor,
+    single-tensor-Adam path on the same thread count. Run it with ``torch.set_num_threads(1)``: batch-1 work does
     not gain from a second thread, and with another process busy on the
     machine libgomp's spin-waiting makes 2 threads many times slower
     (``OMP_WAIT_POLICY=PASSIVE`` avoids that collapse).
@@ -75,6 +102,7 @@ class OnlineTDAdapter:
         train_mode: bool = False,
         fused: bool | None = None,
         optimizer_kwargs: dict[str, Any] | None = None,
+        flat_parameters: bool = True,
     ):
         if fused and train_mode:
             raise ValueError("fused=True needs train_mode=False (BatchNorm in eval mode)")
@@ -90,6 +118,7 @@ class OnlineTDAdapter:
             raise ValueError("fused=True needs a value module whose parameters the TD(0) loss uses as they are")
         self.fused = fusable if fused is None else fused
         self._params = [p for p in self.module.parameters() if p.requires_grad]
+        self._flat, self._grads = flatten_parameters(self._params) if flat_parameters else (None, [])
         self.reset()
 
     def _loss_uses_module_parameters(self) -> bool:
@@ -101,8 +130,8 @@ class OnlineTDAdapter:
 
     def reset(self) -> None:
         """θ' back to the offline weights, a fresh Adam optimiser, ``skipped`` to 0."""
-        self.module.load_state_dict(self._offline_state)
-        self.optimizer = torch.optim.Adam(self.module.parameters(), lr=self.lr, **self.optimizer_kwargs)
+        self.module.load_state_dict(self._offline_state)  # copies into the flat parameter's views
+        self.optimizer = torch.optim.Adam(self._optimised(), lr=self.lr, **self.optimizer_kwargs)
         self.skipped = 0
         self.last_members: torch.Tensor | None = None
 
@@ -138,8 +167,7 @@ class OnlineTDAdapter:
         return self.loss._regression(members[:1], targets)
 
     def _update(self, transition: TensorDictBase, members: torch.Tensor | None = None) -> None:
-        params = self._params
-        self.optimizer.zero_grad(set_to_none=True)
+        self._zero_grads()
         if self.fused:
             if members is None:
                 members, _ = self._pair_values(transition)
@@ -149,16 +177,30 @@ class OnlineTDAdapter:
         if torch.isfinite(loss):
             loss.backward()
             if not self.max_grad_norm:  # only the finiteness check: no rescaling pass
-                grads = [p.grad for p in params if p.grad is not None]
+                grads = [p.grad for p in self._optimised() if p.grad is not None]
                 # One C++ loop over the gradients (get_total_norm loops in Python on CPU).
                 norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))) if grads else torch.zeros(())
             else:
-                norm = torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+                norm = torch.nn.utils.clip_grad_norm_(self._optimised(), self.max_grad_norm)
             if torch.isfinite(norm):
                 self.optimizer.step()
                 return
-        self.optimizer.zero_grad(set_to_none=True)
+        self._zero_grads()
         self.skipped += 1
+
+    def _optimised(self) -> list[torch.nn.Parameter]:
+        """The tensors Adam updates: the flat parameter, or every parameter."""
+        return [self._flat] if self._flat is not None else self._params
+
+    def _zero_grads(self) -> None:
+        """Zero the flat gradient, re-linking any parameter whose ``.grad`` was replaced (e.g. by ``zero_grad()``)."""
+        if self._flat is None:
+            self.optimizer.zero_grad(set_to_none=True)
+            return
+        for param, grad in zip(self._params, self._grads):
+            if param.grad is not grad:
+                param.grad = grad
+        self._flat.grad.zero_()
 
     def step(self, transition: TensorDictBase) -> torch.Tensor:
         """Predict V(s) of one transition (before updating), then run the TD(0) update(s) on it.
