@@ -355,8 +355,8 @@ class ExplorationEnv(gym.Env):
         index = self._reachable_cells_in(grid)
         total = max(len(self._reachable_xy), 1)
         return {
-            "lidar_coverage": float(grid.lidar_seen.reshape(-1)[index].sum()) / total if len(index) else 0.0,
-            "camera_coverage": float(grid.camera_seen.reshape(-1)[index].sum()) / total if len(index) else 0.0,
+            "lidar_coverage": np.count_nonzero(grid.lidar_seen.reshape(-1)[index]) / total if len(index) else 0.0,
+            "camera_coverage": np.count_nonzero(grid.camera_seen.reshape(-1)[index]) / total if len(index) else 0.0,
             "objects_found": len(state["sensors"].mapper.objects),
             "step": state["step"],
             "time_s": state["time"],
