@@ -35,7 +35,9 @@ size free while building.
 
 Prints a summary and writes JSON (``--out``): dataset size and steps, the
 training process's peak RSS, the limit and whether it passed, samples/s, the
-build and epoch times and the machine.
+share of the epoch spent reading batches (the most a prefetching reader could
+hide: 0.5 % here, with the dataset in the page cache), the build and epoch
+times and the machine.
 
     python benchmarks/bench_outofcore.py [--size-gb 4.0] [--image-size 128] [--quick] [--out F.json] [--work DIR]
 """
@@ -150,11 +152,20 @@ def build(path: str, size_gb: float, image_size: int, episodes: int, episode_ste
 def train_epoch(path: str, training: OfflineTraining, seed: int, threads: int, through_mapping: bool, progress: bool) -> dict:
     """``training`` (one epoch) of the N=2 min-ensemble on the dataset at ``path``, read whole;
     times, loss and this process's memory."""
-    torch.set_num_threads(threads)
-    if through_mapping:
-        import opere_rl.training
+    import opere_rl.training
 
-        opere_rl.training.gather_rows = lambda data, index: data[index]
+    torch.set_num_threads(threads)
+    read = (lambda data, index: data[index]) if through_mapping else opere_rl.training.gather_rows
+    gathering = [0.0]  # seconds spent reading batches: the most a prefetching reader could hide
+
+    def timed_read(data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+        start = time.perf_counter()
+        try:
+            return read(data, index)
+        finally:
+            gathering[0] += time.perf_counter() - start
+
+    opere_rl.training.gather_rows = timed_read
     at_start = memory()
     data = load_dataset(path).storage[:]
     returns = data.get(keys.MC_RETURN)[:].double()
@@ -164,7 +175,7 @@ def train_epoch(path: str, training: OfflineTraining, seed: int, threads: int, t
     marks: dict[str, Any] = {}
 
     def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
-        marks.update(time=time.perf_counter(), memory=memory(), metrics=metrics)
+        marks.update(time=time.perf_counter(), memory=memory(), metrics=metrics, gathering=gathering[0])
 
     started = time.perf_counter()
     train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, progress=progress, desc="epoch")
@@ -174,6 +185,8 @@ def train_epoch(path: str, training: OfflineTraining, seed: int, threads: int, t
         "steps": steps,
         "epoch_seconds": marks["time"] - started,
         "samples_per_s": steps / (marks["time"] - started),
+        "batch_read_seconds": marks["gathering"],
+        "batch_read_share_of_epoch": marks["gathering"] / (marks["time"] - started),
         "precise_bn_seconds": ended - marks["time"],
         "precise_bn_samples_per_s": steps / (ended - marks["time"]),
         "loss": marks["metrics"],
@@ -235,6 +248,7 @@ def main(argv: list[str] | None = None) -> dict:
             "passed": passed,
             "dataset_over_peak_rss": built["image_bytes"] / peak,
             "samples_per_s": trained["samples_per_s"],
+            "batch_read_share_of_epoch": trained["batch_read_share_of_epoch"],  # what prefetching could hide
             "build_seconds": built["simulate_seconds"] + built["build_seconds"],
             "epoch_seconds": trained["epoch_seconds"],
             "precise_bn_seconds": trained["precise_bn_seconds"],
