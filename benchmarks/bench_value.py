@@ -14,7 +14,8 @@ Measures, in one run:
   single-tensor Adam, torch's default thread count) against the optimised one
   (fused (s, s') pass, fused Adam over flat parameters, 1 thread) and the steps in between
   (an ablation), all timed round-robin in the same run, with ratios to the
-  baseline.
+  baseline; then the optimised step alone in a fresh process holding only
+  that model, as a robot runs it (the figure for the latency targets).
 - the thread count matters most on a shared machine: with a co-tenant busy,
   libgomp's spin-waiting makes 2 threads many times slower than 1
   (``OMP_WAIT_POLICY=PASSIVE``, set before Python starts, avoids the collapse).
@@ -264,6 +265,29 @@ def bench_online(sizes: dict[int, int], budget_s: float) -> list[dict]:
     return rows
 
 
+def _alone_latencies(px: int, steps: int) -> list[float]:
+    """Seconds of each step of the optimised adapter run in this process alone (one model, as a robot runs it)."""
+    threads, kwargs, vectorize = online_configs(px)["optimised"]
+    adapter, step = make_adapter(px, kwargs, vectorize), transition(px)
+    return round_robin({"alone": (threads, lambda: adapter.step(step))}, steps, warmup=3, budget_s=float("inf"))["alone"]
+
+
+def bench_online_alone(sizes: dict[int, int]) -> list[dict]:
+    """The optimised online step in a fresh process holding only that model: the deployment figure.
+    (In the round-robin process, which holds every configuration's model, the same step has measured
+    up to 1.5x slower at p50 and p99.)"""
+    import multiprocessing
+
+    rows = []
+    for px, steps in sizes.items():
+        with multiprocessing.get_context("spawn").Pool(1) as pool:
+            ts = pool.apply(_alone_latencies, (px, steps))
+        row = latency_row(px, "optimised, alone in a fresh process", 1, ts, None)
+        rows.append(row)
+        print(f"online {px:3d}px optimised alone        p50 {row['p50_ms']:6.1f} ms  p99 {row['p99_ms']:6.1f} ms  n={len(ts)}")
+    return rows
+
+
 def bench_compile(sizes: dict[int, int]) -> list[dict]:
     """The optimised step with compiled members against the eager optimised step, round-robin."""
     import tempfile
@@ -377,6 +401,7 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     result["training"] = bench_training(train_sizes, args.batch, args.train_threads, budget)
     result["online"] = bench_online(online_sizes, budget)
+    result["online_alone"] = bench_online_alone({px: 2 * steps for px, steps in online_sizes.items()})
     result["fast_paths"] = bench_fast_paths(64, 2 if args.quick else 8, args.batch, budget)
     if args.compile:
         result["compile"] = bench_compile({64: 20} if not args.quick else {64: 5})
