@@ -22,6 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.data import gather_rows
 from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy
@@ -134,11 +135,13 @@ def with_target_probs(data: TensorDictBase, policy: CandidatePolicy) -> TensorDi
 
 
 def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple, batch_size: int = 64) -> TensorDict:
-    """``module`` in eval mode under inference mode over ``data`` [N] in chunks; its ``out_keys`` [N, ...]."""
+    """``module`` in eval mode under inference mode over ``data`` [N] in chunks (memmap rows read from
+    their files: :func:`~opere_rl.data.gather_rows`); its ``out_keys`` [N, ...]."""
     parts = []
     with torch.inference_mode(), eval_mode(module):
         for start in range(0, data.shape[0], batch_size):
-            parts.append(module(data[start : start + batch_size].copy()).select(*out_keys))
+            rows = torch.arange(start, min(start + batch_size, data.shape[0]))
+            parts.append(module(gather_rows(data, rows)).select(*out_keys))
     return torch.cat(parts)
 
 
