@@ -152,3 +152,40 @@ def test_explores_a_real_kth_floor_plan(shared_data):
             break
     assert truncated and info["lidar_coverage"] > 0
     assert np.hypot(*(observation[keys.POSE][:2] - start[:2])) > 0.5  # the robot moved through the building
+
+
+def u_corridor_env() -> ExplorationEnv:
+    """A 40 × 8 m hall split by a wall along its length, open only at its far end (x > 38 m): the
+    two arms are 3 m apart through the wall and ~75 m apart around it. The map is set to the truth."""
+    from opere_rl.io.stream import Pose2D
+
+    occupied = np.zeros((80, 400), dtype=bool)
+    occupied[:2], occupied[-2:], occupied[:, :2], occupied[:, -2:] = True, True, True, True
+    occupied[39:41, :380] = True  # the dividing wall, 0.2 m thick, ending 2 m before the far wall
+    world = World.from_array(occupied, 0.1, name="u-corridor")
+    env = ExplorationEnv(World(world.occupied, world.free, 0.1, name="u-corridor", start=Pose2D(0.0, 2.0, 2.0, 0.0)))
+    env.reset(seed=0)
+    grid = env.sensors.mapper.grid
+    grid.ensure_contains(0.0, 0.0, 40.0, 8.0)
+    rows, cols = np.nonzero(np.ones(grid.shape, dtype=bool))
+    x, y = grid.cell_centres(rows, cols)
+    r, c = np.floor(y / 0.1).astype(int), np.floor(x / 0.1).astype(int)
+    inside = (r >= 0) & (r < 80) & (c >= 0) & (c < 400)
+    log_odds = np.zeros(grid.shape, dtype=np.float32)
+    log_odds[rows[inside], cols[inside]] = np.where(occupied[r[inside], c[inside]], 4.0, -4.0)
+    grid.log_odds[:] = log_odds
+    return env
+
+
+def test_the_planner_widens_its_search_only_where_a_wider_box_can_help():
+    env = u_corridor_env()
+    start, across = np.array([2.0, 2.0]), np.array([2.0, 6.0])  # the other arm, behind the dividing wall
+    path, reaches, widen = env._plan(start, across)
+    assert not reaches and widen  # the way round leaves the 5 m box: worth the whole map
+    path, reaches, _ = env._plan(start, across, margin_m=40.0)
+    assert reaches and np.allclose(path[-1], across)
+    length = np.hypot(*np.diff(np.vstack([start, path]), axis=0).T).sum()
+    assert 70.0 < length < 85.0  # round the end of the wall and back
+    in_wall = np.array([2.0, 4.0])  # a goal no box reaches: inside the dividing wall
+    _, reaches, widen = env._plan(start, in_wall)
+    assert not reaches and not widen
