@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import pickle
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import CandidatePolicy
-from opere_rl.envs.workers import init_torch_worker, pool_context
+from opere_rl.envs.workers import map_tasks
 
 #: Tasks per worker process to aim for, so that workers finish together.
 TASKS_PER_PROCESS = 4
@@ -99,19 +99,6 @@ def _ended(env: ExplorationEnv, snapshot: dict[str, Any], observation: dict[str,
     return not observation[keys.CANDIDATE_MASK].any() or snapshot["step"] >= env.max_steps
 
 
-_ROLLER: _Roller | None = None  # a worker process's roller
-
-
-def _init_worker(*args: Any) -> None:
-    init_torch_worker()
-    global _ROLLER
-    _ROLLER = _Roller(*args)
-
-
-def _run_in_worker(task: _Task) -> tuple[int, tuple[int, ...], list[float]]:
-    return _ROLLER.run(task)
-
-
 def _tasks(states: Sequence[dict[str, Any]], n_rollouts: int, processes: int) -> list[_Task]:
     """Each state's rollouts in pieces, about :data:`TASKS_PER_PROCESS` tasks per process in all."""
     pieces = max(1, min(n_rollouts, math.ceil(TASKS_PER_PROCESS * processes / max(len(states), 1))))
@@ -121,16 +108,6 @@ def _tasks(states: Sequence[dict[str, Any]], n_rollouts: int, processes: int) ->
         for i, state in enumerate(states)
         for start in range(0, n_rollouts, size)
     ]
-
-
-def _results(roller_args: tuple, tasks: list[_Task], processes: int) -> Iterator[tuple[int, tuple[int, ...], list[float]]]:
-    """The tasks' results, in this process (``processes`` 1) or over a pool of workers, in any order."""
-    if processes == 1:
-        roller = _Roller(*roller_args)
-        yield from map(roller.run, tasks)
-        return
-    with pool_context().Pool(processes, initializer=_init_worker, initargs=roller_args) as pool:
-        yield from pool.imap_unordered(_run_in_worker, tasks)
 
 
 def ground_truth_values(
@@ -172,7 +149,7 @@ def ground_truth_values(
     tasks = _tasks(states, n_rollouts, processes)
     roller_args = (pickle.dumps(env), pickle.dumps(policy), float(gamma), max_steps, int(seed))
     with tqdm(total=returns.size, desc="ground-truth rollouts", unit="rollout", disable=not progress) as bar:
-        for index, rollouts, values in _results(roller_args, tasks, min(processes, len(tasks)) if tasks else 1):
+        for index, rollouts, values in map_tasks(_Roller, roller_args, tasks, min(processes, len(tasks)) if tasks else 1, ordered=False):
             returns[index, list(rollouts)] = values
             bar.update(len(rollouts))
     return _summarise(returns)

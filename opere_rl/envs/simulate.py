@@ -11,7 +11,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
-from typing import Any
 
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
@@ -20,7 +19,7 @@ from opere_rl.data import build_dataset
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import BehaviourPolicy, CandidatePolicy
 from opere_rl.envs.rollout import candidate_policy, run_episode
-from opere_rl.envs.workers import init_torch_worker, pool_context
+from opere_rl.envs.workers import map_tasks
 from opere_rl.errors import OpereError
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import McapSensorWriter
@@ -66,28 +65,6 @@ class _EpisodeSimulator:
         return name, float(episode["next", "reward"].sum()), read_back
 
 
-_SIMULATOR: _EpisodeSimulator | None = None  # a worker process's simulator
-
-
-def _init_worker(*args: Any) -> None:
-    init_torch_worker()
-    global _SIMULATOR
-    _SIMULATOR = _EpisodeSimulator(*args)
-
-
-def _run_in_worker(index: int) -> tuple[str, float, list[TensorDictBase]]:
-    return _SIMULATOR.run(index)
-
-
-def _episodes(args: tuple, episodes: int, processes: int) -> Iterator[tuple[str, float, list[TensorDictBase]]]:
-    """Each episode's result in episode order, simulated here (``processes`` 1) or over a pool of workers."""
-    if processes == 1:
-        yield from map(_EpisodeSimulator(*args).run, range(episodes))
-        return
-    with pool_context().Pool(processes, initializer=_init_worker, initargs=args) as pool:
-        yield from pool.imap(_run_in_worker, range(episodes))
-
-
 def simulate_dataset(
     env: ExplorationEnv,
     policy: CandidatePolicy,
@@ -126,7 +103,7 @@ def simulate_dataset(
 
         def read_back() -> Iterator[TensorDictBase]:
             with tqdm(total=episodes, desc=f"simulate {env.world.name}", unit="episode", disable=not progress, leave=False) as bar:
-                for name, value, episode_parts in _episodes(args, episodes, min(processes, episodes)):
+                for name, value, episode_parts in map_tasks(_EpisodeSimulator, args, range(episodes), min(processes, episodes), ordered=True):
                     names.append(name)
                     returns.append(value)
                     bar.update()
