@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 from tqdm.auto import tqdm
 
 from opere_rl.argtypes import discount, positive_float, positive_int
-from opere_rl.errors import OpereError
+from opere_rl.errors import OpereError, run_command
 
 if TYPE_CHECKING:
     from tensordict import TensorDict
@@ -189,15 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        args.run(args)
-    except OpereError as error:
-        print(f"opere-rl: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("opere-rl: interrupted; nothing was written", file=sys.stderr)
-        return 1
-    return 0
+    return run_command("opere-rl", lambda: args.run(args))
 
 
 if __name__ == "__main__":

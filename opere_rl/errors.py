@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from os import PathLike
 
 
@@ -15,3 +17,18 @@ class OpereError(Exception):
     def __init__(self, message: str, path: str | PathLike | None = None):
         self.path = None if path is None else str(path)
         super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+def run_command(program: str, action: Callable[[], object], *, interrupted: str = "nothing was written") -> int:
+    """Run a command-line program's ``action``; its exit status: 0, or 2 after one line
+    ``program: error: ...`` for an :class:`OpereError`, or 1 after ``program: interrupted; ...``
+    on Ctrl-C. No traceback either way."""
+    try:
+        action()
+    except OpereError as error:
+        print(f"{program}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{program}: interrupted; {interrupted}", file=sys.stderr)
+        return 1
+    return 0

@@ -33,7 +33,7 @@ from opere_rl import keys
 from opere_rl.data import load_dataset
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_truth_values
 from opere_rl.envs.simulate import simulate_dataset
-from opere_rl.errors import OpereError
+from opere_rl.errors import OpereError, run_command
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.training import torch_threads
 
@@ -250,17 +250,16 @@ def check_config(cfg: DictConfig) -> None:
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)
 def main(cfg: DictConfig) -> None:
-    try:
-        pipeline(cfg)
-    except OpereError as error:  # hydra would print a traceback; bad input gets one line and exit 2
-        print(f"opere_mc_td: error: {error}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("opere_mc_td: interrupted; finished stages are kept: re-run with the same output_dir to resume", file=sys.stderr)
-        sys.exit(1)
+    try:  # hydra would print a traceback; bad input gets one line and exit 2
+        status = run_command(
+            "opere_mc_td", lambda: pipeline(cfg),
+            interrupted="finished stages are kept: re-run with the same output_dir to resume",
+        )
     finally:
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
+    if status:
+        sys.exit(status)
 
 
 def run_one(config: dict, env_name: str, seed: int) -> dict:

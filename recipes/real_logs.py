@@ -65,7 +65,7 @@ from tqdm.auto import tqdm
 
 from opere_rl import keys
 from opere_rl.argtypes import discount, positive_float, positive_int
-from opere_rl.errors import OpereError
+from opere_rl.errors import run_command
 from opere_rl.io.trajectories import ReadReport
 from opere_rl.modules import MinEnsembleValue, set_output_scale
 from opere_rl.objectives import MCValueLoss
@@ -339,18 +339,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = args.out or Path("outputs/real_logs") / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     fields = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__}
-    try:
-        config = Config(**{**fields, "logs": tuple(args.logs)})
-        results = run(config, out, overwrite=args.overwrite, progress=not args.quiet)
-    except OpereError as error:
-        print(f"real_logs: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("real_logs: interrupted; nothing was written", file=sys.stderr)
-        return 1
-    print(results_markdown(results), end="")
-    print(f"wrote {out} in {results['overall']['seconds']['total']:.0f} s")
-    return 0
+
+    def action() -> None:
+        results = run(Config(**{**fields, "logs": tuple(args.logs)}), out, overwrite=args.overwrite, progress=not args.quiet)
+        print(results_markdown(results), end="")
+        print(f"wrote {out} in {results['overall']['seconds']['total']:.0f} s")
+
+    return run_command("real_logs", action)
 
 
 if __name__ == "__main__":
