@@ -25,7 +25,7 @@ eval-mode predictions come out nearly constant.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -123,12 +123,13 @@ def recalibrate_batchnorm(module: nn.Module, data: TensorDictBase, in_keys: list
         norm.reset_running_stats()
         norm.momentum = None
     order = torch.randperm(data.shape[0], generator=torch.Generator().manual_seed(seed))
+    inputs = data.select(*in_keys)
     module.train()
     with torch.no_grad():
         for start in range(0, data.shape[0], batch_size):
             batch = order[start : start + batch_size]
             if batch.numel() > 1:  # BatchNorm cannot normalise a batch of one
-                module(gather_rows(data.select(*in_keys), batch))
+                module(gather_rows(inputs, batch))
     for norm, momentum in zip(norms, momenta):
         norm.momentum = momentum
     module.eval()
@@ -136,12 +137,9 @@ def recalibrate_batchnorm(module: nn.Module, data: TensorDictBase, in_keys: list
 
 def _recalibrate_loss(loss: nn.Module, data: TensorDictBase, batch_size: int, seed: int) -> None:
     for network, params in loss_networks(loss):
-        in_keys = list(getattr(network, "in_keys", []))
-        if params is None:
-            recalibrate_batchnorm(network, data, in_keys, batch_size=batch_size, seed=seed)
-            continue
-        with params.to_module(network):  # BatchNorm updates land in the loss's own buffers
-            recalibrate_batchnorm(network, data, in_keys, batch_size=batch_size, seed=seed)
+        # With functional parameters, the BatchNorm updates land in the loss's own buffers.
+        with nullcontext() if params is None else params.to_module(network):
+            recalibrate_batchnorm(network, data, list(getattr(network, "in_keys", [])), batch_size=batch_size, seed=seed)
 
 
 def set_mode(loss: nn.Module, training: bool) -> None:
@@ -175,7 +173,7 @@ def train_offline(
         training: the budget.
         seed: seeds the batch order.
         after_step: called after every optimiser step.
-        on_epoch: called with (epoch, mean of each loss output over the epoch, this rank's batches).
+        on_epoch: called with (epoch, the mean of each loss output over this rank's batches of the epoch).
         progress: show a progress bar over the batches.
         desc: the progress bar's label.
 
