@@ -5,8 +5,8 @@ beams) with a FrontierPolicy:
 
 - steps/s: the median over ``--repeats`` runs of ``--steps`` steps each;
 - shares of step time (one more run, with timers wrapped around the library's
-  functions here, never in library code): ray casting (``simulate_scan``,
-  ``cast_ranges``), rendering (``render_camera``, less its ray casting),
+  functions here, never in library code): ray casting (``cast_ranges``, one
+  call for the LiDAR's beams and the camera's columns), rendering (``render_camera``),
   detection (``objects_in_view``), mapping (``SensorState.feed`` and
   ``.observation``), planning (``ExplorationEnv._plan``), the policy, and the
   rest; each function's time excludes the timed functions it calls;
@@ -48,9 +48,7 @@ from machine import describe_machine
 
 #: (module, attribute, category): the functions timed for the step-time shares.
 TIMED = (
-    ("opere_rl.envs.exploration", "simulate_scan", "ray casting"),
-    ("opere_rl.envs.sensors", "cast_ranges", "ray casting"),
-    ("opere_rl.envs.render", "cast_ranges", "ray casting"),
+    ("opere_rl.envs.exploration", "cast_ranges", "ray casting"),
     ("opere_rl.envs.exploration", "render_camera", "rendering"),
     ("opere_rl.envs.exploration", "objects_in_view", "detection"),
     ("opere_rl.io.trajectories.SensorState", "feed", "mapping"),

@@ -10,7 +10,9 @@ import torch
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import FrontierPolicy, NearestFrontierPolicy
+from opere_rl.envs.render import render_camera
 from opere_rl.envs.rollout import candidate_policy, run_episode
+from opere_rl.envs.sensors import simulate_scan
 from opere_rl.envs.worlds import World
 from opere_rl.io import read_trajectory
 from opere_rl.io.mcap import McapSensorWriter
@@ -89,6 +91,20 @@ def test_the_known_map_agrees_with_the_true_world_cell_for_cell(world):
         true_cols = np.floor((x - truth.origin[0]) / truth.resolution).astype(int)
         assert len(rows) > 100
         assert true_layer[true_rows, true_cols].all()
+
+
+def test_one_cast_for_lidar_and_camera_gives_the_separate_sensors_messages(env):
+    observation, _ = env.reset(seed=2)
+    policy = FrontierPolicy()
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        observation, *_ = env.step(policy(observation, rng))
+        pose, scan, frame = env.messages[:3]
+        alone = simulate_scan(env.world, pose, beams=env.lidar_beams, range_max=env.lidar_range_m)
+        np.testing.assert_array_equal(scan.ranges, alone.ranges)
+        assert (scan.angle_min, scan.angle_increment, scan.range_min) == (alone.angle_min, alone.angle_increment, alone.range_min)
+        image = render_camera(env.world, pose, env.camera, env.objects_xy)
+        np.testing.assert_array_equal(frame.image, image.transpose(1, 2, 0))
 
 
 def test_a_snapshot_replays_identically(env):

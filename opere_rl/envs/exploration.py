@@ -25,7 +25,7 @@ from scipy import ndimage
 from opere_rl import keys
 from opere_rl.envs.planning import astar, follow_path, inflate
 from opere_rl.envs.render import CameraModel, render_camera
-from opere_rl.envs.sensors import objects_in_view, simulate_scan
+from opere_rl.envs.sensors import cast_ranges, objects_in_view, scan_layout, scan_with_ranges
 from opere_rl.envs.topdown import render_topdown
 from opere_rl.envs.worlds import World, make_world
 from opere_rl.io.stream import CameraFrame, Detection, Detections, Pose2D, SensorMessage
@@ -41,6 +41,8 @@ PLAN_MARGIN_M = 5.0
 SAME_GOAL_M = 0.3
 #: Candidates this close (metres) to a goal found unreachable are masked.
 UNREACHABLE_RADIUS_M = 1.0
+#: The LiDAR's minimum range (metres): nearer returns read -inf.
+LIDAR_RANGE_MIN_M = 0.05
 
 
 class ExplorationEnv(gym.Env):
@@ -107,6 +109,7 @@ class ExplorationEnv(gym.Env):
                 candidates=CandidateOptions(num_candidates=num_candidates),
             ),
         )
+        # The camera draws walls out to the LiDAR's range, so both cast their rays in one call.
         self.camera = CameraModel(size=camera_size, fov_rad=self.camera_fov_rad, range_m=lidar_range_m)
         k, f = num_candidates, keys.NUM_CANDIDATE_FEATURES
         self.observation_space = gym.spaces.Dict(
@@ -248,10 +251,13 @@ class ExplorationEnv(gym.Env):
         state = self._state
         stamp = pose.stamp
         visible = objects_in_view(self.world, pose, state["objects"], self.camera_fov_rad, self.camera_range_m)
-        image = render_camera(self.world, pose, self.camera, state["objects"])
+        scan = scan_layout(self.lidar_beams, 2 * np.pi, LIDAR_RANGE_MIN_M, self.lidar_range_m, stamp)
+        offsets = np.concatenate([scan.angles, self.camera.column_offsets()])
+        ranges = cast_ranges(self.world, pose.x, pose.y, pose.yaw + offsets, self.lidar_range_m)
+        image = render_camera(self.world, pose, self.camera, state["objects"], distance=ranges[self.lidar_beams :])
         messages: list[SensorMessage] = [
             pose,
-            simulate_scan(self.world, pose, beams=self.lidar_beams, range_max=self.lidar_range_m, stamp=stamp),
+            scan_with_ranges(scan, ranges[: self.lidar_beams]),
             CameraFrame(stamp, np.ascontiguousarray(image.transpose(1, 2, 0))),
         ]
         if visible.any():

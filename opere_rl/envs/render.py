@@ -53,7 +53,12 @@ class CameraModel:
 
 
 def render_camera(
-    world: World, pose: Pose2D, camera: CameraModel = CameraModel(), objects_xy: np.ndarray | None = None
+    world: World,
+    pose: Pose2D,
+    camera: CameraModel = CameraModel(),
+    objects_xy: np.ndarray | None = None,
+    *,
+    distance: np.ndarray | None = None,
 ) -> np.ndarray:
     """The camera image at ``pose``: uint8 [3, size, size].
 
@@ -62,11 +67,15 @@ def render_camera(
         pose: the robot's pose.
         camera: the camera model.
         objects_xy: float [N, 2] world positions of the objects to draw where visible.
+        distance: float [size], each column's range as ``cast_ranges`` gives it along
+            ``pose.yaw + camera.column_offsets()`` to ``camera.range_m`` (for a caller
+            casting other rays from the same pose in the same call); cast here when None.
     """
     size = camera.size
     offsets = camera.column_offsets()
     headings = pose.yaw + offsets
-    distance = cast_ranges(world, pose.x, pose.y, headings, camera.range_m)
+    if distance is None:
+        distance = cast_ranges(world, pose.x, pose.y, headings, camera.range_m)
     depth = distance * np.cos(offsets)  # perpendicular distance: straight walls look straight
     rows = (np.arange(size) + 0.5)[:, None]  # [H, 1]
     horizon = size / 2

@@ -74,12 +74,23 @@ def simulate_scan(
     ``range_min`` (the pose inside a wall reads -inf). ``stamp`` defaults to
     the pose's.
     """
+    scan = scan_layout(beams, fov_rad, range_min, range_max, pose.stamp if stamp is None else stamp)
+    return scan_with_ranges(scan, cast_ranges(world, pose.x, pose.y, pose.yaw + scan.angles, range_max))
+
+
+def scan_layout(beams: int, fov_rad: float, range_min: float, range_max: float, stamp: float) -> LaserScan:
+    """A scan of ``beams`` zero readings spread evenly over ``fov_rad`` centred on the heading
+    (a full circle has no duplicate end beam): its ``angles`` are where to cast."""
     full_circle = fov_rad >= 2 * np.pi - 1e-9
     increment = fov_rad / (beams if full_circle else max(beams - 1, 1))
-    scan = LaserScan(pose.stamp if stamp is None else stamp, -fov_rad / 2, increment, range_min, range_max, np.zeros(beams))
-    ranges = cast_ranges(world, pose.x, pose.y, pose.yaw + scan.angles, scan.range_max)
-    ranges[ranges < scan.range_min] = -np.inf
-    return dataclasses.replace(scan, ranges=ranges)
+    return LaserScan(stamp, -fov_rad / 2, increment, range_min, range_max, np.zeros(beams))
+
+
+def scan_with_ranges(layout: LaserScan, ranges: np.ndarray) -> LaserScan:
+    """``layout`` holding the cast distances ``ranges`` [B] (+inf: no return), those nearer than its range_min as -inf."""
+    ranges = np.array(ranges, dtype=np.float64)
+    ranges[ranges < layout.range_min] = -np.inf
+    return dataclasses.replace(layout, ranges=ranges)
 
 
 def cast_ranges(world: World, x: float, y: float, heading: np.ndarray, range_max: float) -> np.ndarray:

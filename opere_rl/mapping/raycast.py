@@ -29,21 +29,20 @@ class RayCells(NamedTuple):
 
 
 def _line_crossings(start: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Parameters t in (0, 1) where segments start + t·delta cross integer lines of one axis.
+    """How often, and where, segments start + t·delta cross integer lines of one axis for t in (0, 1).
 
-    Returns (ray index int64 [X], t float64 [X]).
+    Returns (count int64 [R]: crossings per segment, t float64 [X]: the crossings' parameters,
+    segment by segment, in order along each).
     """
-    end = start + delta
     first = np.floor(start)
-    count = np.abs(np.floor(end) - first).astype(np.int64)
-    ray = np.repeat(np.arange(len(start)), count)
-    offsets = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    forward = delta[ray] > 0
-    # Lines crossed going forward: first+1, first+2, ...; backward: first, first-1, ...
-    line = np.where(forward, first[ray] + 1 + offsets, first[ray] - offsets)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (line - start[ray]) / delta[ray]
-    return ray, t
+    count = np.abs(np.floor(start + delta) - first).astype(np.int64)
+    step = np.sign(delta)
+    # The k-th line crossed (k = 0, 1, ...) is first + 1 + k going forward, first − k going back.
+    # With i the crossing's index over all segments, k = i − (crossings of earlier segments), so
+    # line = step·i + offset: integers, exact in float64. Segments with crossings have delta ≠ 0.
+    offset = first + (delta > 0) - step * (np.cumsum(count) - count)
+    line = np.repeat(step, count) * np.arange(count.sum(), dtype=np.float64) + np.repeat(offset, count)
+    return count, (line - np.repeat(start, count)) / np.repeat(delta, count)
 
 
 def traverse(u0: np.ndarray, v0: np.ndarray, u1: np.ndarray, v1: np.ndarray) -> RayCells:
@@ -58,26 +57,31 @@ def traverse(u0: np.ndarray, v0: np.ndarray, u1: np.ndarray, v1: np.ndarray) -> 
         ray contributes ``|Δcol| + |Δrow| + 1`` entries (a segment passing exactly
         through a grid corner lists the cell past the corner twice).
     """
-    u0, v0, u1, v1 = (np.asarray(a, dtype=np.float64) for a in np.broadcast_arrays(u0, v0, u1, v1))
+    u0, v0, u1, v1 = (np.asarray(a, dtype=np.float64) for a in (u0, v0, u1, v1))
+    if not u0.shape == v0.shape == u1.shape == v1.shape:
+        u0, v0, u1, v1 = np.broadcast_arrays(u0, v0, u1, v1)
     u0, v0, u1, v1 = (a.reshape(-1) for a in (u0, v0, u1, v1))
     du, dv = u1 - u0, v1 - v0
-    ray_u, t_u = _line_crossings(u0, du)
-    ray_v, t_v = _line_crossings(v0, dv)
-    n = len(u0)
-    # Each ray's interval boundaries: 0, its crossings, 1.
-    ray = np.concatenate([np.arange(n), ray_u, ray_v, np.arange(n)])
-    t = np.concatenate([np.zeros(n), t_u, t_v, np.ones(n)])
-    # t lies in [0, 1]: one float key sorts by ray, then along the ray.
-    order = np.argsort(ray + 0.5 * t, kind="stable")
-    ray, t = ray[order], t[order]
-    same_ray = ray[1:] == ray[:-1]
-    mid = 0.5 * (t[1:] + t[:-1])[same_ray]
-    cell_ray = ray[1:][same_ray]
-    col = np.floor(u0[cell_ray] + mid * du[cell_ray]).astype(np.int64)
-    row = np.floor(v0[cell_ray] + mid * dv[cell_ray]).astype(np.int64)
-    last = np.ones(len(cell_ray), dtype=bool)
-    last[:-1] = cell_ray[1:] != cell_ray[:-1]
-    return RayCells(cell_ray, row, col, last)
+    count_u, t_u = _line_crossings(u0, du)
+    count_v, t_v = _line_crossings(v0, dv)
+    rays = np.arange(len(u0))
+    # Each ray's interval boundaries: 0, its crossings, 1. t lies in [0, 1]: one float key
+    # sorts by ray, then along the ray.
+    ray = np.concatenate([rays, np.repeat(rays, count_u), np.repeat(rays, count_v), rays])
+    t = np.concatenate([np.zeros(len(rays)), t_u, t_v, np.ones(len(rays))])
+    t = t[np.argsort(ray + 0.5 * t, kind="stable")]
+    # Ray r has count_u + count_v + 2 boundaries, so count_u + count_v + 1 cells, one per
+    # pair of consecutive boundaries; the pairs that straddle two rays are dropped.
+    cells_per_ray = count_u + count_v + 1
+    ends = np.cumsum(cells_per_ray + 1)
+    within = np.ones(max(len(t) - 1, 0), dtype=bool)
+    within[ends[:-1] - 1] = False
+    mid = 0.5 * (t[1:] + t[:-1])[within]
+    col = np.floor(np.repeat(u0, cells_per_ray) + mid * np.repeat(du, cells_per_ray)).astype(np.int64)
+    row = np.floor(np.repeat(v0, cells_per_ray) + mid * np.repeat(dv, cells_per_ray)).astype(np.int64)
+    last = np.zeros(len(mid), dtype=bool)
+    last[ends - rays - 2] = True
+    return RayCells(np.repeat(rays, cells_per_ray), row, col, last)
 
 
 def first_blocked_prefix(cells: RayCells, blocked: np.ndarray) -> np.ndarray:
