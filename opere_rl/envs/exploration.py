@@ -126,7 +126,7 @@ class ExplorationEnv(gym.Env):
         self._start = self.world.start or self.world.random_free_pose(np.random.default_rng(world_seed), robot_radius_m)
         reachable = self.world.reachable_from(self._start.x, self._start.y, robot_radius_m) & self.world.free
         self._reachable_xy = np.stack(self.world.centre_of(*np.nonzero(reachable)), axis=1)
-        self._coverage_index: tuple[tuple, np.ndarray] | None = None
+        self._reachable_map: tuple[tuple, np.ndarray] | None = None  # (grid extent, reachable cells in it)
         self._state: dict[str, Any] | None = None
 
     # ---- gymnasium API --------------------------------------------------------------
@@ -358,25 +358,27 @@ class ExplorationEnv(gym.Env):
     def _info(self) -> dict[str, Any]:
         state = self._state
         grid = state["sensors"].mapper.grid
-        index = self._reachable_cells_in(grid)
+        reachable = self._reachable_cells_in(grid)
         total = max(len(self._reachable_xy), 1)
         return {
-            "lidar_coverage": np.count_nonzero(grid.lidar_seen.reshape(-1)[index]) / total if len(index) else 0.0,
-            "camera_coverage": np.count_nonzero(grid.camera_seen.reshape(-1)[index]) / total if len(index) else 0.0,
+            "lidar_coverage": np.count_nonzero(grid.lidar_seen & reachable) / total,
+            "camera_coverage": np.count_nonzero(grid.camera_seen & reachable) / total,
             "objects_found": len(state["sensors"].mapper.objects),
             "step": state["step"],
             "time_s": state["time"],
         }
 
     def _reachable_cells_in(self, grid) -> np.ndarray:
-        """Flat indices, in the map's grid, of the world's reachable free cells that it holds (cached per grid extent)."""
+        """bool [grid's shape]: the map's cells that hold a reachable free cell of the world (cached per grid extent)."""
         key = (tuple(grid.origin), grid.shape)
-        if self._coverage_index is None or self._coverage_index[0] != key:
+        if self._reachable_map is None or self._reachable_map[0] != key:
             u, v = grid.world_to_cell_units(self._reachable_xy[:, 0], self._reachable_xy[:, 1])
             col, row = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
             inside = (row >= 0) & (row < grid.shape[0]) & (col >= 0) & (col < grid.shape[1])
-            self._coverage_index = (key, row[inside] * grid.shape[1] + col[inside])
-        return self._coverage_index[1]
+            reachable = np.zeros(grid.shape, dtype=bool)
+            reachable[row[inside], col[inside]] = True
+            self._reachable_map = (key, reachable)
+        return self._reachable_map[1]
 
     def _copy_observation(self) -> dict[str, np.ndarray]:
         return {key: value.copy() for key, value in self._state["observation"].items()}

@@ -23,12 +23,14 @@ Cell = tuple[int, int]
 _SQRT2 = math.sqrt(2.0)
 _STRAIGHT = ((-1, 0), (1, 0), (0, -1), (0, 1))
 _DIAGONAL = ((-1, -1), (-1, 1), (1, -1), (1, 1))
-# f is rounded before it orders the heap: sums of 1 and √2 that are equal in
-# exact arithmetic then tie (and fall to the heuristic tie-break) instead of
-# differing in their last bits. Two distinct lengths a + b√2 with at most n
-# diagonal steps differ by at least about 0.35/n, far more than 10⁻⁶ for any
-# path shorter than 10⁵ diagonal steps.
-_TIE_DECIMALS = 6
+# A* counts lengths in integer units, a straight step _UNIT and a diagonal one
+# round(√2·_UNIT), so sums of equal steps tie exactly (and fall to the heuristic
+# tie-break) and float rounding never decides between equal paths. Each diagonal
+# step errs by at most ½ unit, while two distinct lengths a + b√2 of paths with at
+# most n steps differ by at least about _UNIT / (2.9 n), so the order of lengths is
+# exact for paths of fewer than about 18,000 steps.
+_UNIT = 10**9
+_DIAGONAL_UNITS = round(_SQRT2 * _UNIT)
 
 
 def disc(radius_cells: int) -> np.ndarray:
@@ -88,14 +90,14 @@ def _check_cell(traversable: np.ndarray, cell: Cell, name: str) -> tuple[int, in
     return row, col
 
 
-def _moves(width: int) -> list[tuple[int, float, int, int]]:
-    """The 8 moves on a flat grid of row stride ``width``: (offset, cost, side offset a, side offset b).
+def _moves(width: int) -> list[tuple[int, int, int, int]]:
+    """The 8 moves on a flat grid of row stride ``width``: (offset, cost in units, side offset a, side offset b).
 
     A straight move's side offsets are its own offset (nothing extra to check);
     a diagonal move's are the two straight moves it passes between.
     """
-    moves = [(dr * width + dc, 1.0, dr * width + dc, dr * width + dc) for dr, dc in _STRAIGHT]
-    moves += [(dr * width + dc, _SQRT2, dr * width, dc) for dr, dc in _DIAGONAL]
+    moves = [(dr * width + dc, _UNIT, dr * width + dc, dr * width + dc) for dr, dc in _STRAIGHT]
+    moves += [(dr * width + dc, _DIAGONAL_UNITS, dr * width, dc) for dr, dc in _DIAGONAL]
     return moves
 
 
@@ -135,16 +137,17 @@ def _search(free: bytes, width: int, source: int, target: int, diagonal: bool) -
     """The A* loop on a flat padded grid: each reached cell's predecessor, or None if ``target`` is unreachable."""
     moves = _moves(width) if diagonal else _moves(width)[: len(_STRAIGHT)]
     goal_row, goal_col = divmod(target, width)
-    diag_step = _SQRT2 - 2.0 if diagonal else 0.0
+    diag_step = _DIAGONAL_UNITS - 2 * _UNIT if diagonal else 0
 
-    cost = [math.inf] * len(free)
-    cost[source] = 0.0
+    unreached = 1 << 62
+    cost = [unreached] * len(free)
+    cost[source] = 0
     came_from = {source: source}
     closed = bytearray(len(free))
     row, col = divmod(source, width)
     dr, dc = abs(row - goal_row), abs(col - goal_col)
-    h0 = dr + dc + diag_step * (dr if dr < dc else dc)  # the heuristic, inlined here and below (it is the hot loop)
-    frontier = [(round(h0, _TIE_DECIMALS), h0, source)]
+    h0 = _UNIT * (dr + dc) + diag_step * (dr if dr < dc else dc)  # the heuristic, inlined here and below (the hot loop)
+    frontier = [(h0, h0, source)]
     pop, push = heapq.heappop, heapq.heappush
     while frontier:
         _, _, current = pop(frontier)
@@ -162,8 +165,8 @@ def _search(free: bytes, width: int, source: int, target: int, diagonal: bool) -
                 came_from[neighbour] = current
                 row, col = divmod(neighbour, width)
                 dr, dc = abs(row - goal_row), abs(col - goal_col)
-                h = dr + dc + diag_step * (dr if dr < dc else dc)
-                push(frontier, (round(new_cost + h, _TIE_DECIMALS), h, neighbour))
+                h = _UNIT * (dr + dc) + diag_step * (dr if dr < dc else dc)
+                push(frontier, (new_cost + h, h, neighbour))
     return None
 
 

@@ -181,6 +181,8 @@ def objects_in_view(world: World, pose: Pose2D, objects_xy: np.ndarray, fov_rad:
     bearing = wrap_angle(np.arctan2(dy, dx) - pose.yaw)
     seen = (np.hypot(dx, dy) <= range_m) & (np.abs(bearing) <= fov_rad / 2)
     candidates = np.flatnonzero(seen)
+    if not len(candidates):
+        return seen
     u0, v0 = (pose.x - world.origin[0]) / world.resolution, (pose.y - world.origin[1]) / world.resolution
     u1, v1 = (xy[candidates, 0] - world.origin[0]) / world.resolution, (xy[candidates, 1] - world.origin[1]) / world.resolution
     cells = traverse(u0, v0, u1, v1)

@@ -17,7 +17,7 @@ from scipy import ndimage
 
 from opere_rl.io.stream import Pose2D
 from opere_rl.keys import NUM_CANDIDATE_FEATURES
-from opere_rl.mapping.grid import OccupancyGrid, wrap_angle
+from opere_rl.mapping.grid import OccupancyGrid, true_cells, wrap_angle
 
 _EIGHT_NEIGHBOURS = np.ones((3, 3), dtype=bool)
 
@@ -27,9 +27,12 @@ def frontier_mask(free: np.ndarray, unknown: np.ndarray) -> np.ndarray:
 
     Cells beyond the grid's edge count as unknown.
     """
-    padded = np.pad(unknown, 1, constant_values=True)
-    touches_unknown = padded[:-2, 1:-1] | padded[2:, 1:-1] | padded[1:-1, :-2] | padded[1:-1, 2:]
-    return free & touches_unknown
+    padded = np.ones((unknown.shape[0] + 2, unknown.shape[1] + 2), dtype=bool)
+    padded[1:-1, 1:-1] = unknown
+    touches_unknown = padded[:-2, 1:-1] | padded[2:, 1:-1]
+    touches_unknown |= padded[1:-1, :-2]
+    touches_unknown |= padded[1:-1, 2:]
+    return np.logical_and(free, touches_unknown, out=touches_unknown)
 
 
 def local_frontier(grid: OccupancyGrid, rows: slice, cols: slice) -> np.ndarray:
@@ -44,7 +47,7 @@ def local_frontier(grid: OccupancyGrid, rows: slice, cols: slice) -> np.ndarray:
     c0, c1 = max(cols.start - 1, 0), min(cols.stop + 1, width)
     free = grid.log_odds[r0:r1, c0:c1] < grid.model.free_below
     frontier = frontier_mask(free, ~grid.lidar_seen[r0:r1, c0:c1])
-    return frontier[rows.start - r0 : rows.stop - r0, cols.start - c0 : cols.stop - c0]
+    return np.ascontiguousarray(frontier[rows.start - r0 : rows.stop - r0, cols.start - c0 : cols.stop - c0])
 
 
 class LocalView(NamedTuple):
@@ -80,9 +83,7 @@ def frontier_pieces(frontier: np.ndarray, *, min_cells: int = 5, max_piece_cells
     its cell nearest the piece's centroid. Pieces are ordered by cluster label
     (row-major order of the clusters' first cells), then along the cut.
     """
-    labels, count = ndimage.label(frontier, structure=_EIGHT_NEIGHBOURS)
-    rows, cols = np.nonzero(frontier)  # the labelled cells, in the same row-major order
-    cluster = labels[rows, cols] - 1
+    rows, cols, cluster, count = _clusters(frontier)
     sizes = np.bincount(cluster, minlength=count)
     keep = sizes[cluster] >= min_cells
     rows, cols, cluster = rows[keep], cols[keep], cluster[keep]
@@ -98,6 +99,28 @@ def frontier_pieces(frontier: np.ndarray, *, min_cells: int = 5, max_piece_cells
     order = np.lexsort((distance, inverse))
     first = order[np.searchsorted(inverse[order], np.arange(n))]
     return FrontierPieces(rows[first].astype(np.int64), cols[first].astype(np.int64), size.astype(np.int64))
+
+
+def _clusters(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The True cells of ``mask`` [H, W] in row-major order (rows [n], cols [n]), each one's
+    8-connected cluster [n] (0-based, numbered in row-major order of the clusters' first
+    cells, as ``ndimage.label`` numbers them) and the number of clusters.
+
+    Labelled on ``mask`` with its empty rows and columns squeezed out, one empty line kept
+    per gap: that keeps every adjacency and separation, and frontiers are sparse.
+    """
+    rows, cols = true_cells(mask)
+    kept_rows, kept_cols = _squeezed_lines(mask.any(axis=1)), _squeezed_lines(mask.any(axis=0))
+    labels, count = ndimage.label(mask[kept_rows][:, kept_cols], structure=_EIGHT_NEIGHBOURS)
+    cluster = labels[(np.cumsum(kept_rows) - 1)[rows], (np.cumsum(kept_cols) - 1)[cols]] - 1
+    return rows, cols, cluster, count
+
+
+def _squeezed_lines(occupied: np.ndarray) -> np.ndarray:
+    """bool [L]: the lines to keep, given which hold a True cell: those, and the first empty line after each."""
+    kept = occupied.copy()
+    kept[1:] |= occupied[:-1]
+    return kept
 
 
 def _cut_along_axis(rows: np.ndarray, cols: np.ndarray, cluster: np.ndarray, sizes: np.ndarray, max_piece_cells: int) -> np.ndarray:

@@ -260,6 +260,12 @@ def visible_cells(cells: RayCells, blocked: np.ndarray) -> RayCells:
     return RayCells(*(a[keep] for a in cells))
 
 
+def true_cells(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int64 (rows [n], cols [n]): the True cells of a 2-D mask in row-major order, as
+    ``np.nonzero`` gives them (which is ~10× slower on a 2-D array than on a flat one)."""
+    return np.divmod(np.flatnonzero(mask), mask.shape[1])
+
+
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
     """Angles wrapped to [-π, π]."""
     return np.arctan2(np.sin(angle), np.cos(angle))

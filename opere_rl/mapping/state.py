@@ -27,27 +27,26 @@ MAP_COLOURS = {
     "occupied": (40, 80, 255),
     "frontier": (255, 255, 255),
 }
-_PALETTE = np.array(list(MAP_COLOURS.values()), dtype=np.uint8)
+_PALETTE = np.array(list(MAP_COLOURS.values()), dtype=np.uint8).T.copy()  # [3, classes]
 
 
-def cell_classes(grid: OccupancyGrid, view: LocalView) -> np.ndarray:
-    """uint8 [window]: each cell's index into :data:`MAP_COLOURS` in the view's window."""
+def cell_classes(grid: OccupancyGrid, view: LocalView, out: np.ndarray | None = None) -> np.ndarray:
+    """uint8 [window]: each cell's index into :data:`MAP_COLOURS` in the view's window (written into ``out`` if given)."""
     log_odds = grid.log_odds[view.rows, view.cols]
     free = log_odds < grid.model.free_below
-    classes = free.astype(np.uint8)
-    classes[free & grid.camera_seen[view.rows, view.cols]] = 2
-    classes[log_odds > grid.model.occupied_above] = 3
-    classes[view.frontier] = 4
-    return classes
+    classes = np.add(free, free & grid.camera_seen[view.rows, view.cols], out=out, dtype=np.uint8)  # free 1, camera 2
+    # Occupied (3) and free are exclusive; the frontier (4) is free and outranks the rest.
+    np.maximum(classes, np.multiply(log_odds > grid.model.occupied_above, 3, dtype=np.uint8), out=classes)
+    return np.maximum(classes, np.multiply(view.frontier, 4, dtype=np.uint8), out=classes)
 
 
 @lru_cache(maxsize=8)
-def _sample_offsets(size: int, extent_m: float, subsamples: int) -> tuple[np.ndarray, np.ndarray]:
-    """Robot-frame (ahead, left) metres of every sub-sample point, [size·s, size·s] each."""
-    sub = (np.arange(size * subsamples) + 0.5) / subsamples * (extent_m / size)
-    ahead, left = np.meshgrid(extent_m / 2 - sub, extent_m / 2 - sub, indexing="ij")
-    ahead.flags.writeable = left.flags.writeable = False
-    return ahead, left
+def _sample_offsets(size: int, extent_m: float, subsamples: int) -> np.ndarray:
+    """float64 [size·s]: the sub-sample points' offsets (metres) from the image's centre, ahead
+    (rows, top first) and to the left (columns, left first) alike."""
+    offsets = extent_m / 2 - (np.arange(size * subsamples) + 0.5) / subsamples * (extent_m / size)
+    offsets.flags.writeable = False
+    return offsets
 
 
 def map_image(
@@ -72,23 +71,31 @@ def map_image(
     Returns:
         uint8 [3, size, size].
     """
-    ahead, left = _sample_offsets(size, float(extent_m), subsamples)
-    classes = np.zeros(ahead.shape, dtype=np.uint8)
+    offsets = _sample_offsets(size, float(extent_m), subsamples)
+    samples = len(offsets)
+    classes = np.zeros((samples, samples), dtype=np.uint8)
     if grid.shape[0]:
         view = view or local_view(grid, pose.x, pose.y, extent_m / np.sqrt(2) + grid.resolution)
         # A ring of unknown (class 0) around the window: samples outside it clip onto the ring.
-        window = np.pad(cell_classes(grid, view), 1)
-        height, width = window.shape
+        height, width = view.frontier.shape[0] + 2, view.frontier.shape[1] + 2
+        window = np.zeros((height, width), dtype=np.uint8)
+        cell_classes(grid, view, out=window[1:-1, 1:-1])
         cos, sin = np.cos(pose.yaw) / grid.resolution, np.sin(pose.yaw) / grid.resolution
         u0, v0 = grid.world_to_cell_units(pose.x, pose.y)
-        col = (np.floor(u0 - view.cols.start + cos * ahead - sin * left) + 1).clip(0, width - 1).astype(np.int64)
-        row = (np.floor(v0 - view.rows.start + sin * ahead + cos * left) + 1).clip(0, height - 1).astype(np.int64)
-        classes = window.ravel().take(row * width + col)
+        # Sample (i, j) lies `offsets[i]` ahead and `offsets[j]` to the left: its cell coordinates are
+        # a sum of one term per image axis. Clipped to [0, size − 1] first, truncation is the floor.
+        col = np.add.outer(u0 - view.cols.start + 1 + cos * offsets, -sin * offsets)
+        row = np.add.outer(v0 - view.rows.start + 1 + sin * offsets, cos * offsets)
+        col = np.clip(col, 0, width - 1, out=col).astype(np.int64)
+        row = np.clip(row, 0, height - 1, out=row).astype(np.int64)
+        row *= width
+        row += col
+        classes = window.ravel().take(row)
     pooled = classes[::subsamples, ::subsamples].copy()
     for dr in range(subsamples):
         for dc in range(subsamples):
             np.maximum(pooled, classes[dr::subsamples, dc::subsamples], out=pooled)
-    return np.ascontiguousarray(_PALETTE[pooled].transpose(2, 0, 1))
+    return _PALETTE.take(pooled, axis=1)
 
 
 @dataclass(frozen=True)
