@@ -12,6 +12,7 @@ boxes, hidden where a wall is nearer in their column.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -82,22 +83,25 @@ def render_camera(
     with np.errstate(divide="ignore"):
         top = horizon - camera.focal_px * (camera.wall_height_m - camera.height_m) / depth
         bottom = horizon + camera.focal_px * camera.height_m / depth
-    image = _background(size, horizon)
     wall = (rows >= top[None, :]) & (rows < bottom[None, :]) & np.isfinite(depth)[None, :]
     colours = _wall_colours(world, pose, headings, distance, camera)  # [W, 3]
-    image = np.where(wall[..., None], colours[None, :, :], image)
+    image = np.where(wall[..., None], colours[None, :, :], _background(size))  # [H, W, 3]
     if objects_xy is not None and len(objects_xy):
         image = _draw_objects(image, pose, np.asarray(objects_xy, dtype=np.float64), depth, camera)
     return np.ascontiguousarray(np.clip(image, 0, 255).astype(np.uint8).transpose(2, 0, 1))
 
 
-def _background(size: int, horizon: float) -> np.ndarray:
-    """float [H, W, 3]: ceiling above the horizon, floor below, both lighter away from it."""
+@lru_cache(maxsize=8)
+def _background(size: int) -> np.ndarray:
+    """float [H, 1, 3] (read-only; the same in every column): ceiling above the horizon, floor
+    below, both lighter away from it."""
+    horizon = size / 2
     rows = (np.arange(size) + 0.5)[:, None, None]
     away = np.abs(rows - horizon) / horizon  # 0 at the horizon, 1 at the image edge
     shade = 0.45 + 0.55 * away
-    colour = np.where(rows < horizon, _CEILING, _FLOOR)
-    return np.broadcast_to(colour * shade, (size, size, 3)).copy()
+    background = np.where(rows < horizon, _CEILING, _FLOOR) * shade
+    background.flags.writeable = False
+    return background
 
 
 def _wall_colours(world: World, pose: Pose2D, headings: np.ndarray, distance: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -122,18 +126,19 @@ def _draw_objects(image: np.ndarray, pose: Pose2D, objects_xy: np.ndarray, depth
     columns = np.arange(size) + 0.5
     rows = (np.arange(size) + 0.5)[:, None]
     horizon = size / 2
+    # Which objects show in some column: in range, and nearer than the wall there.
+    ahead_clipped = np.maximum(ahead, 0.1)  # the columns of objects too near are never used
+    centre = horizon - camera.focal_px * left / ahead_clipped
+    half_width = 0.5 * camera.focal_px * camera.object_width_m / ahead_clipped
+    in_columns = (np.abs(columns[None, :] - centre[:, None]) <= half_width[:, None]) & (ahead[:, None] < depth[None, :])
+    shown = (ahead > 0.1) & (ahead <= camera.range_m) & in_columns.any(axis=1)
     # Farthest first, so nearer objects paint over farther ones.
     for index in np.argsort(-ahead):
-        if ahead[index] <= 0.1 or ahead[index] > camera.range_m:
-            continue
-        centre = horizon - camera.focal_px * left[index] / ahead[index]
-        half_width = 0.5 * camera.focal_px * camera.object_width_m / ahead[index]
-        in_columns = (np.abs(columns - centre) <= half_width) & (ahead[index] < depth)
-        if not in_columns.any():
+        if not shown[index]:
             continue
         floor_row = horizon + camera.focal_px * camera.height_m / ahead[index]
         top_row = horizon + camera.focal_px * (camera.height_m - camera.object_height_m) / ahead[index]
-        box = (rows >= top_row) & (rows < floor_row) & in_columns[None, :]
+        box = (rows >= top_row) & (rows < floor_row) & in_columns[index][None, :]
         fade = 1.0 / (1.0 + 0.12 * ahead[index])
         image = np.where(box[..., None], _OBJECT_COLOUR * (0.4 + 0.6 * fade), image)
     return image

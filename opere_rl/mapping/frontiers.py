@@ -88,17 +88,22 @@ def frontier_pieces(frontier: np.ndarray, *, min_cells: int = 5, max_piece_cells
     keep = sizes[cluster] >= min_cells
     rows, cols, cluster = rows[keep], cols[keep], cluster[keep]
     piece = _cut_along_axis(rows, cols, cluster, sizes, max_piece_cells)
-    # One id per (cluster, piece), in order.
+    # One id per (cluster, piece) that holds cells, in order: keys are small and dense.
     key = cluster * (int(piece.max(initial=0)) + 1) + piece
-    ids, inverse = np.unique(key, return_inverse=True)
-    n = len(ids)
+    present = np.bincount(key) > 0
+    inverse = (np.cumsum(present) - 1)[key]
+    n = np.count_nonzero(present)
     size = np.bincount(inverse, minlength=n)
     centre_r = np.bincount(inverse, weights=rows, minlength=n) / np.maximum(size, 1)
     centre_c = np.bincount(inverse, weights=cols, minlength=n) / np.maximum(size, 1)
     distance = (rows - centre_r[inverse]) ** 2 + (cols - centre_c[inverse]) ** 2
-    order = np.lexsort((distance, inverse))
-    first = order[np.searchsorted(inverse[order], np.arange(n))]
-    return FrontierPieces(rows[first].astype(np.int64), cols[first].astype(np.int64), size.astype(np.int64))
+    # Each piece's viewpoint: its first cell (row-major) at the least distance.
+    nearest = np.full(n, np.inf)
+    np.minimum.at(nearest, inverse, distance)
+    at_least = np.flatnonzero(distance == nearest[inverse])
+    first = np.full(n, len(rows))
+    np.minimum.at(first, inverse[at_least], at_least)
+    return FrontierPieces(rows[first], cols[first], size.astype(np.int64))
 
 
 def _clusters(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -139,15 +144,16 @@ def _cut_along_axis(rows: np.ndarray, cols: np.ndarray, cluster: np.ndarray, siz
     var_c = np.bincount(cluster, weights=dc * dc, minlength=count)
     cov = np.bincount(cluster, weights=dr * dc, minlength=count)
     angle = 0.5 * np.arctan2(2 * cov, var_r - var_c)
-    along = dr * np.cos(angle[cluster]) + dc * np.sin(angle[cluster])
+    along = dr * np.cos(angle)[cluster] + dc * np.sin(angle)[cluster]
     low = np.full(count, np.inf)
     high = np.full(count, -np.inf)
     np.minimum.at(low, cluster, along)
     np.maximum.at(high, cluster, along)
     parts = np.ceil(sizes / max_piece_cells).astype(np.int64)
     span = np.maximum(high - low, 1e-9)[cluster]
-    piece = np.floor((along - low[cluster]) / span * parts[cluster]).astype(np.int64)
-    return np.clip(piece, 0, np.maximum(parts[cluster] - 1, 0))
+    parts = parts[cluster]
+    piece = np.floor((along - low[cluster]) / span * parts).astype(np.int64)  # ≥ 0; = parts at the far end
+    return np.minimum(piece, parts - 1, out=piece)
 
 
 def box_counts(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, half_width: int) -> np.ndarray:
