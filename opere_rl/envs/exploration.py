@@ -23,7 +23,8 @@ import torch
 from scipy import ndimage
 
 from opere_rl import keys
-from opere_rl.envs.planning import astar, follow_path, inflate
+from opere_rl.envs.inflation import InflatedObstacles
+from opere_rl.envs.planning import astar, follow_path
 from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.sensors import cast_ranges, objects_in_view, scan_layout, scan_with_ranges
 from opere_rl.envs.topdown import render_topdown
@@ -127,6 +128,8 @@ class ExplorationEnv(gym.Env):
         reachable = self.world.reachable_from(self._start.x, self._start.y, robot_radius_m) & self.world.free
         self._reachable_xy = np.stack(self.world.centre_of(*np.nonzero(reachable)), axis=1)
         self._reachable_map: tuple[tuple, np.ndarray] | None = None  # (grid extent, reachable cells in it)
+        # The map's obstacles grown by the robot's radius: a cache, rebuilt from whatever map it is asked about.
+        self._inflated = InflatedObstacles(int(np.ceil(robot_radius_m / self.world.resolution)))
         self._state: dict[str, Any] | None = None
 
     # ---- gymnasium API --------------------------------------------------------------
@@ -312,13 +315,11 @@ class ExplorationEnv(gym.Env):
         grid = self._state["sensors"].mapper.grid
         margin = margin_m + self.robot_radius_m
         low, high = np.minimum(start_xy, goal_xy) - margin, np.maximum(start_xy, goal_xy) + margin
-        radius = int(np.ceil(self.robot_radius_m / grid.resolution))
-        factor = 2 if radius >= 2 else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
+        factor = 2 if self._inflated.radius >= 2 else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
         rows, cols = grid.window((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, float(np.max(high - low)) / 2)
         rows, cols = slice(rows.start - rows.start % factor, rows.stop), slice(cols.start - cols.start % factor, cols.stop)
-        log_odds = grid.log_odds[rows, cols]
-        free = log_odds < grid.model.free_below
-        traversable = free & ~inflate(log_odds > grid.model.occupied_above, radius)
+        free = grid.log_odds[rows, cols] < grid.model.free_below
+        traversable = free & ~self._inflated.window(grid, rows, cols)
         (su, sv), (gu, gv) = grid.world_to_cell_units(*start_xy), grid.world_to_cell_units(*goal_xy)
         su, sv, gu, gv = su - cols.start, sv - rows.start, gu - cols.start, gv - rows.start
         height, width = traversable.shape
@@ -339,9 +340,9 @@ class ExplorationEnv(gym.Env):
             coarse_start, coarse_goal = start, goal
             coarse[coarse_start] = True
             component = _component(coarse, coarse_start)
-        # Near the box's edge the inflation misses walls outside it; farther in, the box sees what the whole map does.
+        # Free space reaching the box's edge (its last whole coarse cell, or the part block past it) may go on outside.
         open_sides = (rows.start > 0, rows.stop < grid.shape[0], cols.start > 0, cols.stop < grid.shape[1])
-        confined = _clear_of_sides(component, -(-(radius + 1) // factor) + 1, open_sides)
+        confined = _clear_of_sides(component, 2, open_sides)
         reaches = bool(component[coarse_goal])
         widen = not reaches and bool(coarse[coarse_goal]) and not confined
         if not reaches:
