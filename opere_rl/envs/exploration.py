@@ -44,6 +44,8 @@ SAME_GOAL_M = 0.3
 UNREACHABLE_RADIUS_M = 1.0
 #: The LiDAR's minimum range (metres): nearer returns read -inf.
 LIDAR_RANGE_MIN_M = 0.05
+#: Where along a segment (fractions of its length) a straight-line check looks first.
+_SEGMENT_SAMPLES = np.linspace(0.0, 1.0, 10)[1:-1]
 
 
 class ExplorationEnv(gym.Env):
@@ -326,10 +328,9 @@ class ExplorationEnv(gym.Env):
         if not (0 <= sv < height and 0 <= su < width and 0 <= gv < height and 0 <= gu < width):
             return np.zeros((0, 2)), False, True
         start, goal = (int(sv), int(su)), (int(gv), int(gu))
-        line = traverse(np.array([su]), np.array([sv]), np.array([gu]), np.array([gv]))
         clear = traversable.copy()
         clear[start] = clear[goal] = True
-        if clear[line.row, line.col].all():
+        if _segment_clear(clear, su, sv, gu, gv):
             return goal_xy.reshape(1, 2), True, False
         coarse = _coarsen(traversable, factor)
         coarse_start, coarse_goal = (start[0] // factor, start[1] // factor), (goal[0] // factor, goal[1] // factor)
@@ -388,6 +389,17 @@ class ExplorationEnv(gym.Env):
 def _gap(path: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
     """Metres between the goal and where ``path`` (from ``start``) ends."""
     return float(np.hypot(*(goal - (path[-1] if len(path) else start))))
+
+
+def _segment_clear(clear: np.ndarray, u0: float, v0: float, u1: float, v1: float) -> bool:
+    """Whether every cell of ``clear`` [H, W] that the segment (u0, v0) → (u1, v1) (cell units)
+    passes is True. The cells under a few points along it are looked at first: one of them
+    blocked settles it (the usual case) without the whole traversal."""
+    t = _SEGMENT_SAMPLES
+    if not clear[np.floor(v0 + t * (v1 - v0)).astype(np.int64), np.floor(u0 + t * (u1 - u0)).astype(np.int64)].all():
+        return False
+    line = traverse(np.array([u0]), np.array([v0]), np.array([u1]), np.array([v1]))
+    return bool(clear[line.row, line.col].all())
 
 
 def _remaining(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:

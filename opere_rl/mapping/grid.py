@@ -218,8 +218,8 @@ class OccupancyGrid:
         if camera_fov_rad is not None:
             used = usable_beams(ranges, scan.range_min, scan.range_max)
             in_view = np.flatnonzero((np.abs(wrap_angle(angles[used])) <= camera_fov_rad / 2 + 1e-9)[cells.ray])
-            ray = cells.ray[in_view]
-            reach = np.hypot(cells.col[in_view] + 0.5 - beams.u0[ray], cells.row[in_view] + 0.5 - beams.v0[ray])
+            u0, v0 = self.world_to_cell_units(pose.x, pose.y)  # where every beam starts
+            reach = np.hypot(cells.col[in_view] + 0.5 - u0, cells.row[in_view] + 0.5 - v0)
             self.camera_seen.reshape(-1)[flat[in_view[reach * self.resolution <= camera_range_m]]] = True
 
     def integrate_camera_frustum(self, pose: Pose2D, fov_rad: float, range_m: float, *, rays: int | None = None) -> None:

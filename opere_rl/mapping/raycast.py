@@ -3,8 +3,8 @@
 Coordinates here are in *cell units*: the point (u, v) lies in cell
 (row=floor(v), col=floor(u)). A segment visits every cell its line passes
 through (Amanatides & Woo), found without per-cell Python loops: the crossings
-of vertical and horizontal grid lines of all rays are generated together, sorted
-along each ray, and each interval between consecutive crossings names one cell.
+of vertical and horizontal grid lines of all rays are generated together and
+sorted along each ray, and each crossing moves the ray on by one column or row.
 """
 
 from __future__ import annotations
@@ -54,8 +54,10 @@ def traverse(u0: np.ndarray, v0: np.ndarray, u1: np.ndarray, v1: np.ndarray) -> 
 
     Returns:
         :class:`RayCells`, ordered by ray then by distance from the start. Each
-        ray contributes ``|Δcol| + |Δrow| + 1`` entries (a segment passing exactly
-        through a grid corner lists the cell past the corner twice).
+        ray contributes ``|Δcol| + |Δrow| + 1`` cells, each a 4-neighbour of the
+        one before: a segment passing exactly through a grid corner crosses the
+        column line first, so it visits the cell beside the corner too, and no
+        ray slips through two cells that touch only at a corner.
     """
     u0, v0, u1, v1 = (np.asarray(a, dtype=np.float64) for a in (u0, v0, u1, v1))
     if not u0.shape == v0.shape == u1.shape == v1.shape:
@@ -65,23 +67,31 @@ def traverse(u0: np.ndarray, v0: np.ndarray, u1: np.ndarray, v1: np.ndarray) -> 
     count_u, t_u = _line_crossings(u0, du)
     count_v, t_v = _line_crossings(v0, dv)
     rays = np.arange(len(u0))
-    # Each ray's interval boundaries: 0, its crossings, 1. t lies in [0, 1]: one float key
-    # sorts by ray, then along the ray.
-    ray = np.concatenate([rays, np.repeat(rays, count_u), np.repeat(rays, count_v), rays])
-    t = np.concatenate([np.zeros(len(rays)), t_u, t_v, np.ones(len(rays))])
-    t = t[np.argsort(ray + 0.5 * t, kind="stable")]
-    # Ray r has count_u + count_v + 2 boundaries, so count_u + count_v + 1 cells, one per
-    # pair of consecutive boundaries; the pairs that straddle two rays are dropped.
+    # Each ray's entries: its start (t = 0), then its crossings; t lies in [0, 1], so one float
+    # key sorts by ray, then along the ray (ties: column crossings first, as concatenated).
+    ray = np.concatenate([rays, np.repeat(rays, count_u), np.repeat(rays, count_v)])
+    t = np.concatenate([np.zeros(len(rays)), t_u, t_v])
+    crosses_u = np.zeros(len(t), dtype=bool)
+    crosses_u[len(rays) : len(rays) + len(t_u)] = True
+    crosses_u = crosses_u[np.argsort(ray + 0.5 * t, kind="stable")]
+    # Entry k of a ray is its k-th cell: the start cell moved one column per column crossing so
+    # far and one row per row crossing.
     cells_per_ray = count_u + count_v + 1
-    ends = np.cumsum(cells_per_ray + 1)
-    within = np.ones(max(len(t) - 1, 0), dtype=bool)
-    within[ends[:-1] - 1] = False
-    mid = 0.5 * (t[1:] + t[:-1])[within]
-    col = np.floor(np.repeat(u0, cells_per_ray) + mid * np.repeat(du, cells_per_ray)).astype(np.int64)
-    row = np.floor(np.repeat(v0, cells_per_ray) + mid * np.repeat(dv, cells_per_ray)).astype(np.int64)
-    last = np.zeros(len(mid), dtype=bool)
-    last[ends - rays - 2] = True
+    starts = np.cumsum(cells_per_ray) - cells_per_ray
+    crosses_v = ~crosses_u
+    crosses_v[starts] = False
+    col = _cells_along(np.floor(u0), np.sign(du), np.cumsum(crosses_u), starts, cells_per_ray)
+    row = _cells_along(np.floor(v0), np.sign(dv), np.cumsum(crosses_v), starts, cells_per_ray)
+    last = np.zeros(len(t), dtype=bool)
+    last[starts + cells_per_ray - 1] = True
     return RayCells(np.repeat(rays, cells_per_ray), row, col, last)
+
+
+def _cells_along(first: np.ndarray, step: np.ndarray, crossed: np.ndarray, starts: np.ndarray, cells_per_ray: np.ndarray) -> np.ndarray:
+    """int64 [C]: one axis's cell index of every entry: the ray's first cell [R] plus its step [R]
+    (±1) per line crossed, from ``crossed`` [C], the crossings counted over all entries so far."""
+    first, step = first.astype(np.int64), step.astype(np.int64)
+    return np.repeat(first - step * crossed[starts], cells_per_ray) + np.repeat(step, cells_per_ray) * crossed
 
 
 def first_blocked_prefix(cells: RayCells, blocked: np.ndarray) -> np.ndarray:
