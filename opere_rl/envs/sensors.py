@@ -104,7 +104,8 @@ def cast_ranges(world: World, x: float, y: float, heading: np.ndarray, range_max
     fields = _fields(world)
     # Padded cell units: the grid's cell (0, 0) is padded cell (1, 1).
     start = np.array([[(x - world.origin[0]) / world.resolution + 1], [(y - world.origin[1]) / world.resolution + 1]])
-    if fields.blocked.reshape(-1)[_flat(fields, start[0], start[1])[0]]:
+    col, row = (int(min(max(coordinate, 0.0), size - 1)) for coordinate, size in zip(start[:, 0], (fields.width, fields.height)))
+    if fields.blocked[row, col]:
         return np.zeros(len(heading))
     unit, reach = np.stack([np.cos(heading), np.sin(heading)]), range_max / world.resolution
     ranges, along, todo = np.full(len(heading), np.inf), np.zeros(len(heading)), np.arange(len(heading))
@@ -133,8 +134,8 @@ def cast_ranges(world: World, x: float, y: float, heading: np.ndarray, range_max
 
 def _flat(fields: _Fields, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """int64: flat index of the padded cell holding each point (u, v) (padded cell units; outside → the ring)."""
-    col = np.clip(u, 0, fields.width - 1).astype(np.int64)
-    row = np.clip(v, 0, fields.height - 1).astype(np.int64)
+    col = np.clip(u, 0, fields.width - 1).astype(np.int64, copy=False)
+    row = np.clip(v, 0, fields.height - 1).astype(np.int64, copy=False)
     return row * fields.width + col
 
 
@@ -142,16 +143,15 @@ def _first_blocked(cells: RayCells, blocked: np.ndarray) -> np.ndarray:
     """int64 [H]: index into ``cells`` of each ray's first blocked cell, for the rays that meet one."""
     at = np.flatnonzero(blocked)
     ray = cells.ray[at]
-    return at[np.r_[True, ray[1:] != ray[:-1]]] if len(at) else at
+    return at[np.concatenate(([True], ray[1:] != ray[:-1]))] if len(at) else at
 
 
 def _entry_distance(start: np.ndarray, unit: np.ndarray, row: np.ndarray, col: np.ndarray) -> np.ndarray:
     """float64 [H]: cells from ``start`` (u, v) [2, 1] or [2, H] along ``unit`` [2, H] to where each ray enters
     cell (row, col) [H] (slab method: the later of its entries into the cell's column and row), ≥ 0."""
     near_side = np.stack([col, row]) + (unit < 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(unit != 0, (near_side - start) / unit, -np.inf)
-    return np.maximum(t.max(axis=0), 0.0)
+    t = np.divide(near_side - start, unit, out=np.full(unit.shape, -np.inf), where=unit != 0)
+    return t.max(axis=0, initial=0.0)
 
 
 def camera_visible_cells(world: World, pose: Pose2D, fov_rad: float, range_m: float, rays: int | None = None) -> tuple[np.ndarray, np.ndarray]:
