@@ -91,6 +91,11 @@ class OccupancyGrid:
         """Grow the grid (by whole blocks) so the world box lies inside it."""
         res, block = self.resolution, self._block
         rows, cols = self.shape
+        origin_x, origin_y = float(self.origin[0]), float(self.origin[1])
+        inside = (0 <= (x_min - origin_x) / res and 0 <= (y_min - origin_y) / res
+                  and (x_max - origin_x) / res < cols and (y_max - origin_y) / res < rows)
+        if rows and inside:
+            return  # what follows would grow nothing: floor(a) ≥ 0 ⇔ a ≥ 0, floor(a) < n ⇔ a < n
         if rows == 0:
             # First use: a block-aligned grid around the box.
             self.origin = np.floor(np.array([x_min, y_min]) / (block * res)) * block * res
