@@ -19,13 +19,16 @@ beams) with a FrontierPolicy:
   the first (which starts the forkserver: it imports the library once) and a
   later one (the per-call cost of a pool);
 - the machine's parallel capacity at the time: two independent step loops in
-  two processes against one (a shared machine gives less than 2).
+  two processes against one (a shared machine gives less than 2);
+- with ``--against REV``: env steps/s of this checkout against a git revision
+  (checked out in a temporary worktree), in alternating fresh processes, and
+  the ratio.
 
 Prints and writes JSON, with the load average at the start and end (the
 machine may be shared: wall-clock rates fall with the load; steps per CPU
 second less so).
 
-    python benchmarks/bench_env.py [--quick] [--out FILE.json]
+    python benchmarks/bench_env.py [--quick] [--against REV] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ import json
 import os
 import pickle
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -230,8 +236,6 @@ def bench_rollouts(n_states: int, n_rollouts: int, max_steps: int, repeats: int)
 
 def bench_simulate(episodes: int, max_steps: int, repeats: int) -> dict[str, Any]:
     """Episodes/s of :func:`simulate_dataset` (simulate, write MCAP, read back, build the dataset) with 1 and 2 processes."""
-    import tempfile
-
     from opere_rl.envs import BehaviourPolicy, ExplorationEnv
     from opere_rl.envs.simulate import simulate_dataset
 
@@ -254,11 +258,76 @@ def bench_simulate(episodes: int, max_steps: int, repeats: int) -> dict[str, Any
     return result
 
 
+#: A child process's step loop: the library from the tree named first on sys.path, run_steps from here.
+_CHILD_STEPS = """
+import json, sys
+sys.path[:0] = [sys.argv[1], sys.argv[2]]
+import numpy as np, torch
+torch.set_num_threads(1)
+from bench_env import run_steps
+from opere_rl.envs import ExplorationEnv, FrontierPolicy
+steps, repeats = int(sys.argv[3]), int(sys.argv[4])
+env, policy = ExplorationEnv(), FrontierPolicy()
+print(json.dumps([steps / run_steps(env, policy, steps, np.random.default_rng(r))[0] for r in range(repeats)]))
+"""
+
+
+def _child_rates(tree: Path, steps: int, repeats: int) -> list[float]:
+    """Steps/s of ``repeats`` default step loops in a fresh process running the library of ``tree``."""
+    here = Path(__file__).resolve().parent
+    result = subprocess.run([sys.executable, "-c", _CHILD_STEPS, str(tree), str(here), str(steps), str(repeats)],
+                            cwd=tree, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise SystemExit(f"bench_env: the step loop failed in {tree}: {(result.stderr.strip().splitlines() or ['?'])[-1]}")
+    return json.loads(result.stdout)
+
+
+def _commit_of(revision: str) -> tuple[Path, str]:
+    """This checkout's root and the commit ``revision`` names in it; a one-line exit where it names none."""
+    root = Path(__file__).resolve().parent.parent
+    found = subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}"], capture_output=True, text=True)
+    if found.returncode != 0:
+        raise SystemExit(f"bench_env: --against {revision!r} names no commit in {root}")
+    return root, found.stdout.strip()
+
+
+def bench_against(revision: str, steps: int, repeats: int, rounds: int) -> dict[str, Any]:
+    """Env steps/s of this checkout (as it is, uncommitted changes included) against a git
+    revision, in alternating fresh processes (``rounds`` each, ``repeats`` loops per process):
+    the two share the machine's state of the moment, so their ratio is what this noisy machine
+    can tell. The revision is checked out in a temporary git worktree, removed afterwards."""
+    root, commit = _commit_of(revision)
+    with tempfile.TemporaryDirectory() as work:
+        tree = Path(work) / "baseline"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(tree), commit], capture_output=True, check=True)
+        try:
+            baseline, candidate = [], []
+            for _ in range(rounds):
+                baseline += _child_rates(tree, steps, repeats)
+                candidate += _child_rates(root, steps, repeats)
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(tree)], capture_output=True)
+    return {
+        "baseline_revision": revision,
+        "baseline_commit": commit,
+        "steps": steps,
+        "loops_each": len(candidate),
+        "baseline_steps_per_s": statistics.median(baseline),
+        "candidate_steps_per_s": statistics.median(candidate),
+        "ratio": statistics.median(candidate) / statistics.median(baseline),
+        "baseline_all": baseline,
+        "candidate_all": candidate,
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a few seconds: fewer steps, states and rollouts")
     parser.add_argument("--out", help="write the JSON here too")
+    parser.add_argument("--against", metavar="REV", help="also measure env steps/s against this git revision (alternating processes)")
     args = parser.parse_args(argv)
+    if args.against:
+        _commit_of(args.against)  # fail before the long part
     torch.set_num_threads(1)
     steps, repeats = (30, 3) if args.quick else (200, 5)
     n_states, n_rollouts, max_steps, rollout_repeats = (2, 4, 8, 1) if args.quick else (4, 8, 25, 3)
@@ -270,8 +339,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "ground_truth_rollouts": bench_rollouts(n_states, n_rollouts, max_steps, rollout_repeats),
         "simulate_dataset": bench_simulate(sim_episodes, sim_steps, sim_repeats),
         "parallel_capacity": bench_parallel_capacity(steps),
-        "load_average_1min_at_end": os.getloadavg()[0],
     }
+    if args.against:
+        report["env_steps_against_revision"] = bench_against(args.against, steps, repeats=repeats, rounds=1 if args.quick else 3)
+    report["load_average_1min_at_end"] = os.getloadavg()[0]
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
