@@ -84,22 +84,27 @@ def render_camera(
         top = horizon - camera.focal_px * (camera.wall_height_m - camera.height_m) / depth
         bottom = horizon + camera.focal_px * camera.height_m / depth
     wall = (rows >= top[None, :]) & (rows < bottom[None, :]) & np.isfinite(depth)[None, :]
-    colours = _wall_colours(world, pose, headings, distance, camera)  # [W, 3]
+    colours = _pixels(_wall_colours(world, pose, headings, distance, camera))  # [W, 3]
     image = np.where(wall[..., None], colours[None, :, :], _background(size))  # [H, W, 3]
     if objects_xy is not None and len(objects_xy):
         image = _draw_objects(image, pose, np.asarray(objects_xy, dtype=np.float64), depth, camera)
-    return np.ascontiguousarray(np.clip(image, 0, 255).astype(np.uint8).transpose(2, 0, 1))
+    return np.ascontiguousarray(image.transpose(2, 0, 1))
+
+
+def _pixels(colour: np.ndarray) -> np.ndarray:
+    """uint8: float colours clipped to [0, 255] and truncated."""
+    return np.clip(colour, 0, 255).astype(np.uint8)
 
 
 @lru_cache(maxsize=8)
 def _background(size: int) -> np.ndarray:
-    """float [H, 1, 3] (read-only; the same in every column): ceiling above the horizon, floor
+    """uint8 [H, 1, 3] (read-only; the same in every column): ceiling above the horizon, floor
     below, both lighter away from it."""
     horizon = size / 2
     rows = (np.arange(size) + 0.5)[:, None, None]
     away = np.abs(rows - horizon) / horizon  # 0 at the horizon, 1 at the image edge
     shade = 0.45 + 0.55 * away
-    background = np.where(rows < horizon, _CEILING, _FLOOR) * shade
+    background = _pixels(np.where(rows < horizon, _CEILING, _FLOOR) * shade)
     background.flags.writeable = False
     return background
 
@@ -118,7 +123,7 @@ def _wall_colours(world: World, pose: Pose2D, headings: np.ndarray, distance: np
 
 
 def _draw_objects(image: np.ndarray, pose: Pose2D, objects_xy: np.ndarray, depth: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """Draw upright boxes for the objects in front of the camera, depth-tested per column."""
+    """``image`` uint8 [H, W, 3] with upright boxes drawn for the objects in front of the camera, depth-tested per column."""
     size = camera.size
     dx, dy = objects_xy[:, 0] - pose.x, objects_xy[:, 1] - pose.y
     ahead = np.cos(pose.yaw) * dx + np.sin(pose.yaw) * dy
@@ -140,5 +145,5 @@ def _draw_objects(image: np.ndarray, pose: Pose2D, objects_xy: np.ndarray, depth
         top_row = horizon + camera.focal_px * (camera.height_m - camera.object_height_m) / ahead[index]
         box = (rows >= top_row) & (rows < floor_row) & in_columns[index][None, :]
         fade = 1.0 / (1.0 + 0.12 * ahead[index])
-        image = np.where(box[..., None], _OBJECT_COLOUR * (0.4 + 0.6 * fade), image)
+        image = np.where(box[..., None], _pixels(_OBJECT_COLOUR * (0.4 + 0.6 * fade)), image)
     return image
