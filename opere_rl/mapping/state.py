@@ -83,7 +83,7 @@ def map_image(
         cos, sin = np.cos(pose.yaw) / grid.resolution, np.sin(pose.yaw) / grid.resolution
         u0, v0 = grid.world_to_cell_units(pose.x, pose.y)
         # Sample (i, j) lies `offsets[i]` ahead and `offsets[j]` to the left: its cell coordinates are
-        # a sum of one term per image axis. Clipped to [0, size − 1] first, truncation is the floor.
+        # a sum of one term per image axis. Clipped into the padded window first, truncation is the floor.
         col = np.add.outer(u0 - view.cols.start + 1 + cos * offsets, -sin * offsets)
         row = np.add.outer(v0 - view.rows.start + 1 + sin * offsets, cos * offsets)
         col = np.clip(col, 0, width - 1, out=col).astype(np.int64)
