@@ -302,3 +302,15 @@ def test_pointcloud_to_scan_keeps_the_nearest_point_per_azimuth_bin():
     # Bins of 90° from -180°: [-180,-90), [-90,0), [0,90), [90,180). 0° lands in bin 2, 90° in bin 3.
     assert result.ranges.tolist() == [np.inf, np.inf, 1.0, 3.0]
     assert result.angles.tolist() == pytest.approx([-3 * np.pi / 4, -np.pi / 4, np.pi / 4, 3 * np.pi / 4])
+
+
+def test_traverse_steps_to_a_4_neighbour_and_crosses_a_corner_by_its_column_first():
+    rng = np.random.default_rng(1)
+    u0, v0, u1, v1 = (np.round(rng.uniform(-30, 30, 200) * 2) / 2 for _ in range(4))  # many exact corners
+    cells = traverse(u0, v0, u1, v1)
+    same_ray = cells.ray[1:] == cells.ray[:-1]
+    steps = np.abs(np.diff(cells.row)) + np.abs(np.diff(cells.col))
+    assert (steps[same_ray] == 1).all()
+    # Through the corner (3, 3) between cells (2, 3) and (3, 2): the cell across the column line comes first.
+    assert cells_of(traverse(np.array([2.5]), np.array([2.5]), np.array([3.5]), np.array([3.5]))) == [(2, 2), (2, 3), (3, 3)]
+    assert cells_of(traverse(np.array([3.5]), np.array([3.5]), np.array([2.5]), np.array([2.5]))) == [(3, 3), (3, 2), (2, 2)]

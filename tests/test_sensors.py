@@ -231,3 +231,18 @@ def test_cast_ranges_along_a_grid_line():
     ranges = cast_ranges(world, 1.5, 1.3, np.array([-np.pi / 2, np.pi / 2, np.pi, 0.0]), 20.0)
     # down to y = -1.0, up to y = 3.6, left to x = 0.5, right to the pillar's face at x = 3.3
     np.testing.assert_allclose(ranges, [2.3, 2.3, 1.0, 1.8], atol=1e-9)
+
+
+def test_no_beam_slips_between_wall_cells_that_touch_at_a_corner():
+    # A wall of single cells along the anti-diagonal row + col = 39: neighbours touch only at
+    # corners. Beams at ±45° from cell centres on the main diagonal meet it exactly at such a
+    # corner, (u, v) = (20, 20) in cells from the world's origin, whatever their start.
+    occupied = np.zeros((40, 40), dtype=bool)
+    occupied[np.arange(40), 39 - np.arange(40)] = True
+    world = World(occupied, ~occupied, RES)
+    for start in (5.5, 10.5, 17.5):
+        x = y = start * RES
+        ranges = cast_ranges(world, x, y, np.array([np.pi / 4]), 20.0)
+        np.testing.assert_allclose(ranges, [np.hypot(2.0 - x, 2.0 - y)], atol=1e-9)
+        scan = simulate_scan(world, Pose2D(0.0, x, y, np.pi / 4), beams=8)  # beam 4 points along the heading
+        assert abs(scan.ranges[4] - np.hypot(2.0 - x, 2.0 - y)) < EXACT
