@@ -104,8 +104,8 @@ def cast_ranges(world: World, x: float, y: float, heading: np.ndarray, range_max
     fields = _fields(world)
     # Padded cell units: the grid's cell (0, 0) is padded cell (1, 1).
     start = np.array([[(x - world.origin[0]) / world.resolution + 1], [(y - world.origin[1]) / world.resolution + 1]])
-    col, row = (int(min(max(coordinate, 0.0), size - 1)) for coordinate, size in zip(start[:, 0], (fields.width, fields.height)))
-    if fields.blocked[row, col]:
+    col, row = int(min(max(start[0, 0], 0.0), fields.width - 1)), int(min(max(start[1, 0], 0.0), fields.height - 1))
+    if fields.blocked[row, col]:  # the start's padded cell (off the grid: the ring)
         return np.zeros(len(heading))
     unit, reach = np.stack([np.cos(heading), np.sin(heading)]), range_max / world.resolution
     ranges, along, todo = np.full(len(heading), np.inf), np.zeros(len(heading)), np.arange(len(heading))
