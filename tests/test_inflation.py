@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import pickle
 
 import numpy as np
 import pytest
@@ -70,3 +71,18 @@ def test_only_walls_within_the_radius_count_and_walls_outside_the_window_do():
     assert window[10, 0] and window[10, 1] and not window[10, 2]  # 2 and 3 cells from the wall; 4 is past the radius
     assert window[8, 0] and not window[7, 0]  # (8, 6): √(4 + 4) ≤ 3 from (10, 4); (7, 6): √(9 + 4) > 3
     assert np.count_nonzero(window) == np.count_nonzero(inflate(grid.occupied(), 3)[:, 6:])
+
+
+def test_a_pickled_copy_starts_empty_and_answers_the_same():
+    rng = np.random.default_rng(3)
+    grid = OccupancyGrid(0.1, block_m=1.0)
+    grid.ensure_contains(0.0, 0.0, 3.0, 3.0)
+    scribble(grid, rng, 300)
+    inflated = InflatedObstacles(3)
+    everything = (slice(0, grid.shape[0]), slice(0, grid.shape[1]))
+    expected = inflated.window(grid, *everything)
+    data = pickle.dumps(inflated)
+    assert len(data) < 200  # the counts (some 18,000 cells here) are not carried
+    copied = pickle.loads(data)
+    assert copied.radius == 3
+    np.testing.assert_array_equal(copied.window(grid, *everything), expected)

@@ -41,6 +41,12 @@ class InflatedObstacles:
         self._occupied = np.zeros((0, 0), dtype=bool)
         self._count = np.zeros((2 * radius_cells, 2 * radius_cells), dtype=np.int32)
 
+    def __getstate__(self) -> dict:
+        return {"radius": self.radius}  # a cache: a pickled copy (a worker's env) starts empty
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["radius"])
+
     def window(self, grid: OccupancyGrid, rows: slice, cols: slice) -> np.ndarray:
         """bool [window]: the cells of the grid's window ``(rows, cols)`` (slices inside the grid)
         within ``radius_cells`` (centre to centre) of an occupied cell of the grid."""
