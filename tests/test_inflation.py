@@ -82,7 +82,7 @@ def test_a_pickled_copy_starts_empty_and_answers_the_same():
     everything = (slice(0, grid.shape[0]), slice(0, grid.shape[1]))
     expected = inflated.window(grid, *everything)
     data = pickle.dumps(inflated)
-    assert len(data) < 200  # the counts (some 18,000 cells here) are not carried
+    assert len(data) < 200  # the per-cell counts and occupancy are not carried
     copied = pickle.loads(data)
     assert copied.radius == 3
     np.testing.assert_array_equal(copied.window(grid, *everything), expected)
