@@ -235,8 +235,8 @@ def test_cast_ranges_along_a_grid_line():
 
 def test_no_beam_slips_between_wall_cells_that_touch_at_a_corner():
     # A wall of single cells along the anti-diagonal row + col = 39: neighbours touch only at
-    # corners. Beams at ±45° from cell centres on the main diagonal meet it exactly at such a
-    # corner, (u, v) = (20, 20) in cells from the world's origin, whatever their start.
+    # corners. A beam at 45° from a cell centre on the main diagonal meets it exactly at such a
+    # corner, (u, v) = (20, 20) in cells from the world's origin, whatever its start.
     occupied = np.zeros((40, 40), dtype=bool)
     occupied[np.arange(40), 39 - np.arange(40)] = True
     world = World(occupied, ~occupied, RES)
