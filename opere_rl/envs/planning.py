@@ -90,12 +90,15 @@ def _check_cell(traversable: np.ndarray, cell: Cell, name: str) -> tuple[int, in
     return row, col
 
 
-def _moves(width: int) -> tuple[list[int], list[tuple[int, int, int]]]:
-    """The moves on a flat grid of row stride ``width``: the 4 straight offsets, and the 4
-    diagonal ones with the two straight offsets each passes between (both must be free)."""
-    straight = [dr * width + dc for dr, dc in _STRAIGHT]
-    diagonal = [(dr * width + dc, dr * width, dc) for dr, dc in _DIAGONAL]
-    return straight, diagonal
+def _moves(width: int) -> list[tuple[int, int, int, int]]:
+    """The 8 moves on a flat grid of row stride ``width``: (offset, cost in units, side offset a, side offset b).
+
+    A straight move's side offsets are its own offset (nothing extra to check);
+    a diagonal move's are the two straight moves it passes between.
+    """
+    moves = [(dr * width + dc, _UNIT, dr * width + dc, dr * width + dc) for dr, dc in _STRAIGHT]
+    moves += [(dr * width + dc, _DIAGONAL_UNITS, dr * width, dc) for dr, dc in _DIAGONAL]
+    return moves
 
 
 def astar(traversable: np.ndarray, start: Cell, goal: Cell, *, diagonal: bool = True) -> list[Cell] | None:
@@ -132,9 +135,7 @@ def astar(traversable: np.ndarray, start: Cell, goal: Cell, *, diagonal: bool = 
 
 def _search(free: bytes, width: int, source: int, target: int, diagonal: bool) -> dict[int, int] | None:
     """The A* loop on a flat padded grid: each reached cell's predecessor, or None if ``target`` is unreachable."""
-    straight, diagonals = _moves(width)
-    if not diagonal:
-        diagonals = []
+    moves = _moves(width) if diagonal else _moves(width)[: len(_STRAIGHT)]
     goal_row, goal_col = divmod(target, width)
     diag_step = _DIAGONAL_UNITS - 2 * _UNIT if diagonal else 0
 
@@ -156,19 +157,9 @@ def _search(free: bytes, width: int, source: int, target: int, diagonal: bool) -
             continue
         closed[current] = 1
         base = cost[current]
-        new_cost = base + _UNIT
-        for offset in straight:
+        for offset, step, side_a, side_b in moves:
             neighbour = current + offset
-            if new_cost < cost[neighbour] and free[neighbour]:
-                cost[neighbour] = new_cost
-                came_from[neighbour] = current
-                row, col = divmod(neighbour, width)
-                dr, dc = abs(row - goal_row), abs(col - goal_col)
-                h = _UNIT * (dr + dc) + diag_step * (dr if dr < dc else dc)
-                push(frontier, (new_cost + h, h, neighbour))
-        new_cost = base + _DIAGONAL_UNITS
-        for offset, side_a, side_b in diagonals:
-            neighbour = current + offset
+            new_cost = base + step
             if new_cost < cost[neighbour] and free[neighbour] and free[current + side_a] and free[current + side_b]:
                 cost[neighbour] = new_cost
                 came_from[neighbour] = current
