@@ -26,6 +26,7 @@ from opere_rl.data import (
     transition_sampler,
 )
 from opere_rl.errors import OpereError
+from tests.memory import HAS_PROC, NEEDS_PROC, dataset_mb, figures_in_fresh_process
 
 K, F = 4, keys.NUM_CANDIDATE_FEATURES
 
@@ -185,10 +186,6 @@ RSS_SCRIPT = textwrap.dedent(
     import sys
     from opere_rl.data import load_dataset
 
-    def rss_mb(field):
-        with open("/proc/self/status") as status:
-            return next(int(line.split()[1]) for line in status if line.startswith(field)) / 1024
-
     rss, anon = rss_mb("VmRSS:"), rss_mb("RssAnon:")
     rb = load_dataset(sys.argv[1], batch_size=64)
     opened = rss_mb("VmRSS:") - rss
@@ -200,7 +197,7 @@ RSS_SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc to read the RSS")
+@pytest.mark.skipif(not HAS_PROC, reason=NEEDS_PROC)
 def test_load_does_not_read_data_into_memory(tmp_path: Path) -> None:
     """A ~190 MB dataset (64×64 map images) opens with no RSS growth and samples without copying it.
 
@@ -210,11 +207,9 @@ def test_load_does_not_read_data_into_memory(tmp_path: Path) -> None:
     path = tmp_path / "big"
     parts = (make_trajectory([200] * 10, first_episode=10 * i, seed=i, map_size=64) for i in range(4))
     build_dataset(parts, path)
-    data_mb = sum(entry["bytes"] for entry in read_meta(path)["keys"]) / 2**20
+    data_mb = dataset_mb(path)
     assert data_mb > 150
-    result = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(path)], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    opened_mb, anon_mb = map(float, result.stdout.split()[-2:])
+    opened_mb, anon_mb = figures_in_fresh_process(RSS_SCRIPT, path)
     assert opened_mb < 0.05 * data_mb, f"opening grew the RSS by {opened_mb:.0f} MB for a {data_mb:.0f} MB dataset"
     assert anon_mb < 0.05 * data_mb, f"sampling grew anonymous memory by {anon_mb:.0f} MB for a {data_mb:.0f} MB dataset"
 

@@ -4,8 +4,6 @@ weights exactly, and reading a dataset whole keeps a process's RSS far below the
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -14,11 +12,12 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
 from opere_rl import keys
-from opere_rl.data import build_dataset, gather_rows, load_dataset, read_meta
+from opere_rl.data import build_dataset, gather_rows, load_dataset
 from opere_rl.data import rows as rows_module
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue
 from opere_rl.objectives import MCValueLoss
 from opere_rl.training import OfflineTraining, torch_threads, train_offline
+from tests.memory import HAS_PROC, NEEDS_PROC, dataset_mb, figures_in_fresh_process
 
 
 def image_episodes(lengths: list[int], px: int, first_episode: int = 0, seed: int = 0) -> TensorDict:
@@ -103,10 +102,6 @@ RSS_SCRIPT = textwrap.dedent(
     import torch
     from opere_rl.data import gather_rows, load_dataset
 
-    def rss_mb():
-        with open("/proc/self/status") as status:
-            return next(int(line.split()[1]) for line in status if line.startswith("VmRSS:")) / 1024
-
     def epoch_growth(data, gather):
         before = rss_mb()
         order = torch.randperm(data.shape[0], generator=torch.Generator().manual_seed(0))
@@ -120,16 +115,14 @@ RSS_SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc to read the RSS")
+@pytest.mark.skipif(not HAS_PROC, reason=NEEDS_PROC)
 def test_reading_a_dataset_whole_keeps_rss_bounded(tmp_path: Path) -> None:
     """A ~400 MB dataset (128 px images) read whole in shuffled batches of 32: gather_rows grows a fresh
     process's RSS by a small fraction of it; plain indexing (then, in the same process) by most of it."""
     path = tmp_path / "big"
     build_dataset((image_episodes([250] * 2, px=128, first_episode=2 * i, seed=i) for i in range(4)), path)
-    data_mb = sum(entry["bytes"] for entry in read_meta(path)["keys"]) / 2**20
+    data_mb = dataset_mb(path)
     assert data_mb > 350
-    result = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(path)], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    gathered_mb, indexed_mb = map(float, result.stdout.split()[-2:])
+    gathered_mb, indexed_mb = figures_in_fresh_process(RSS_SCRIPT, path)
     assert gathered_mb < 0.1 * data_mb, f"gather_rows grew the RSS by {gathered_mb:.0f} MB for a {data_mb:.0f} MB dataset"
     assert indexed_mb > 0.5 * data_mb, f"indexing grew the RSS by {indexed_mb:.0f} MB only: the check would not see the problem"
