@@ -29,7 +29,7 @@ from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.sensors import cast_ranges, objects_in_view, scan_layout, scan_with_ranges
 from opere_rl.envs.topdown import render_topdown
 from opere_rl.envs.worlds import World, make_world
-from opere_rl.io.stream import CameraFrame, Detection, Detections, Pose2D, SensorMessage
+from opere_rl.io.stream import CameraFrame, Detection, Detections, LaserScan, Pose2D, SensorMessage
 from opere_rl.io.trajectories import SensorState, TrajectoryOptions
 from opere_rl.mapping.frontiers import CandidateOptions, candidate_viewpoints
 from opere_rl.mapping.raycast import traverse
@@ -112,8 +112,10 @@ class ExplorationEnv(gym.Env):
                 candidates=CandidateOptions(num_candidates=num_candidates),
             ),
         )
-        # The camera draws walls out to the LiDAR's range, so both cast their rays in one call.
+        # The camera draws walls out to the LiDAR's range, so both cast their rays in one call:
+        # the beams' angles, then the columns', from the heading.
         self.camera = CameraModel(size=camera_size, fov_rad=self.camera_fov_rad, range_m=lidar_range_m)
+        self._ray_offsets = np.concatenate([self._scan_layout(0.0).angles, self.camera.column_offsets()])
         k, f = num_candidates, keys.NUM_CANDIDATE_FEATURES
         self.observation_space = gym.spaces.Dict(
             {
@@ -256,9 +258,8 @@ class ExplorationEnv(gym.Env):
         state = self._state
         stamp = pose.stamp
         visible = objects_in_view(self.world, pose, state["objects"], self.camera_fov_rad, self.camera_range_m)
-        scan = scan_layout(self.lidar_beams, 2 * np.pi, LIDAR_RANGE_MIN_M, self.lidar_range_m, stamp)
-        offsets = np.concatenate([scan.angles, self.camera.column_offsets()])
-        ranges = cast_ranges(self.world, pose.x, pose.y, pose.yaw + offsets, self.lidar_range_m)
+        scan = self._scan_layout(stamp)
+        ranges = cast_ranges(self.world, pose.x, pose.y, pose.yaw + self._ray_offsets, self.lidar_range_m)
         image = render_camera(self.world, pose, self.camera, state["objects"], distance=ranges[self.lidar_beams :])
         messages: list[SensorMessage] = [
             pose,
@@ -272,6 +273,10 @@ class ExplorationEnv(gym.Env):
         for message in messages:
             state["sensors"].feed(message)
         state["messages"].extend(messages)
+
+    def _scan_layout(self, stamp: float) -> LaserScan:
+        """The LiDAR's scan at ``stamp`` before its readings: a full circle of ``lidar_beams``."""
+        return scan_layout(self.lidar_beams, 2 * np.pi, LIDAR_RANGE_MIN_M, self.lidar_range_m, stamp)
 
     def _observe(self) -> dict[str, np.ndarray]:
         """The state's observation. Candidates within :data:`UNREACHABLE_RADIUS_M` of a goal the
