@@ -8,6 +8,7 @@ evaluation needs.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zlib
@@ -27,6 +28,7 @@ from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy
 from opere_rl.envs.simulate import episode_seed
+from opere_rl.errors import OpereError
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode, set_output_scale
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, write_action_log_prob
@@ -65,21 +67,98 @@ def stage_seed(*parts: Any) -> int:
     return zlib.crc32("/".join(map(str, parts)).encode()) & 0x7FFFFFFF
 
 
+#: The key that marks a numpy array (or scalar) in a saved stage output (see :func:`save_atomic`).
+NUMPY_TAG = "__opere_numpy__"
+
+
 def save_atomic(obj: Any, path: Path) -> None:
-    """``torch.save`` (or JSON for a ``.json`` path) to a temporary file, then moved into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    """Write a stage output to a temporary file beside ``path``, flushed to disk, then moved into place.
+
+    A ``.json`` path gets JSON. Any other path gets ``torch.save`` of a tree that
+    :func:`load` reads back with ``torch.load(weights_only=True)`` (no code runs):
+    ``None``, ``bool``, ``int``, ``float``, ``str``, ``torch.Tensor`` (dense,
+    any dtype), numpy arrays and scalars of bool, int, uint8 or float dtypes
+    (stored as tensors, tagged, and read back as numpy), and ``dict`` (keys
+    ``str``/``int``), ``list`` and ``tuple`` of these. Anything else (a
+    TensorDict, a dataclass, a module) is a ``TypeError`` naming its place in
+    the tree: save its tensors or its ``state_dict()`` instead.
+
+    Raises:
+        OpereError: the file cannot be written (disk full, file size limit,
+            permissions); nothing is left at ``path`` or beside it.
+    """
     if path.suffix == ".json":
-        tmp.write_text(json.dumps(obj, indent=1))
-    else:
-        torch.save(obj, tmp)
-    os.replace(tmp, path)
+        data = json.dumps(obj, indent=1).encode()
+    else:  # serialised in memory: torch's file writer turns a failed write into an opaque RuntimeError
+        buffer = io.BytesIO()
+        torch.save(_encode(obj, "output"), buffer)
+        data = buffer.getvalue()
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise OpereError(f"cannot write the stage output: {error.strerror or error}", path) from error
 
 
 def load(path: Path) -> Any:
-    if path.suffix == ".json":
-        return json.loads(path.read_text())
-    return torch.load(path, weights_only=False)
+    """A stage output written by :func:`save_atomic`, read without running code from the file.
+
+    Raises:
+        OpereError: the file is not a stage output (tampered with, truncated, or
+            holding anything but the types :func:`save_atomic` writes), naming it.
+    """
+    try:
+        if path.suffix == ".json":
+            return json.loads(path.read_bytes())
+        return _decode(torch.load(path, map_location="cpu", weights_only=True))
+    except Exception as error:  # whatever a damaged or foreign file makes the reader raise, it is bad input
+        detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise OpereError(f"not a readable stage output ({type(error).__name__}: {detail[:200]}); delete it to recompute the stage", path) from error
+
+
+def _encode(obj: Any, where: str) -> Any:
+    """``obj`` with numpy arrays and scalars as tagged tensors; TypeError for any type :func:`save_atomic` does not take."""
+    if obj is None or isinstance(obj, (bool, int, float, str)) and type(obj).__module__ == "builtins":
+        return obj
+    if isinstance(obj, torch.Tensor):
+        if type(obj) not in (torch.Tensor, torch.nn.Parameter) or obj.layout != torch.strided:
+            raise TypeError(f"{where}: {type(obj).__name__} ({obj.layout}) is not a plain dense tensor")
+        return obj.detach()
+    if isinstance(obj, (np.ndarray, np.generic)):
+        array = np.asarray(obj)
+        if array.dtype.kind not in "biuf" or array.dtype.kind == "u" and array.dtype != np.uint8:
+            raise TypeError(f"{where}: numpy dtype {array.dtype} cannot be saved (bool, int, uint8 and float only)")
+        return {NUMPY_TAG: torch.from_numpy(array.copy(order="C")), "scalar": isinstance(obj, np.generic)}
+    if type(obj) in (list, tuple):
+        return type(obj)(_encode(v, f"{where}[{i}]") for i, v in enumerate(obj))
+    if type(obj) is dict:
+        if NUMPY_TAG in obj:
+            raise TypeError(f"{where}: the key {NUMPY_TAG!r} is reserved")
+        out = {}
+        for k, v in obj.items():
+            if type(k) not in (str, int):
+                raise TypeError(f"{where}: dict key {k!r} is not a str or an int")
+            out[k] = _encode(v, f"{where}[{k!r}]")
+        return out
+    raise TypeError(f"{where}: {type(obj).__module__}.{type(obj).__qualname__} cannot be saved as a stage output")
+
+
+def _decode(obj: Any) -> Any:
+    """The inverse of :func:`_encode`: tagged tensors back to numpy."""
+    if isinstance(obj, dict):
+        if NUMPY_TAG in obj:
+            array = obj[NUMPY_TAG].numpy()
+            return array[()] if obj["scalar"] else array
+        return {k: _decode(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_decode(v) for v in obj)
+    return obj
 
 
 # ---- models --------------------------------------------------------------------------------
