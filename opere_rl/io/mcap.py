@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from io import BytesIO
 from os import PathLike
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator, NamedTuple
 
 import lz4.frame
 import numpy as np
@@ -46,7 +46,7 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, ChunkIndex, Schema
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from opere_rl.errors import OpereError
@@ -456,7 +456,18 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publis
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start time, end time, uncompressed size, CRC, compression length
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, summary CRC
 _FOOTER_AND_MAGIC = _FOOTER.size + len(_MAGIC)
-_MAX_UNCOMPRESSED = 4 << 30
+#: Bounds on what one record may make the reader hold, so that a hostile file stays within memory:
+#: a chunk's compressed and uncompressed bytes, a schema or channel record, the summary section, and the
+#: messages of chunks that overlap in time (payload bytes plus ~160 bytes of bookkeeping each).
+_MAX_CHUNK = 128 << 20
+_MAX_DIRECTORY_RECORD = 16 << 20
+_MAX_SUMMARY = 256 << 20
+_MAX_HELD = 512 << 20
+_MESSAGE_OVERHEAD = 160
+#: A file of more than this many chunks that average under _MIN_MEAN_CHUNK bytes is refused: reading it
+#: costs per chunk, not per byte (a writer with a tiny chunk size, or a file built to stall the reader).
+_MAX_TINY_CHUNKS = 100_000
+_MIN_MEAN_CHUNK = 4096
 _SKIPPED_OPCODES = frozenset(
     {
         Opcode.HEADER,
@@ -474,6 +485,29 @@ _SKIPPED_OPCODES = frozenset(
 _RawMessage = tuple[int, int, bytes]  # log time (ns), channel id, payload
 _Batch = tuple[int, list[_RawMessage]]  # start time (ns; no message is earlier), messages
 _RECOVER_HINT = "pass recover=True (--recover) to read its intact prefix"
+
+
+class _ChunkEntry(NamedTuple):
+    """What the reader uses of a Chunk Index record: where the chunk is and which channels it holds."""
+
+    start_time: int  # ns: no message of the chunk is earlier
+    offset: int  # file offset of the Chunk record
+    length: int  # bytes of the Chunk record
+    channels: frozenset[int]  # channel ids with messages in it (empty: not indexed)
+
+
+def _mib(size: int) -> str:
+    return f"{size / 2**20:.0f} MiB"
+
+
+def _too_many_tiny_chunks(count: int, size: int) -> str | None:
+    """Why ``count`` chunks in ``size`` bytes are refused, or None."""
+    if count > _MAX_TINY_CHUNKS and size < count * _MIN_MEAN_CHUNK:
+        return (
+            f"{count} chunks averaging {size // count} bytes: more than {_MAX_TINY_CHUNKS} chunks under "
+            f"{_MIN_MEAN_CHUNK} bytes on average are not read (rewrite the file with larger chunks)"
+        )
+    return None
 
 
 class _Damaged(Exception):
@@ -590,11 +624,13 @@ def _records(data: bytes, base: int = 0) -> Iterator[tuple[int, int, int]]:
         position = start + length
 
 
-def _read_summary(file, size: int) -> tuple[_Directory, list[ChunkIndex]] | None:
+def _read_summary(file, size: int) -> tuple[_Directory, list[_ChunkEntry]] | None:
     """The summary's directory and chunk indexes, checked against the footer's CRC.
 
     None when the footer says there is no summary. Raises _Truncated without
-    a footer, _Damaged when the summary does not check out.
+    a footer, _Damaged when the summary does not check out: over
+    ``_MAX_SUMMARY``, chunk indexes pointing outside the data section
+    (between the magic and the summary) or at overlapping bytes.
     """
     if size < len(_MAGIC) + _FOOTER_AND_MAGIC:
         raise _Truncated(f"truncated MCAP file ({size} bytes, no footer); {_RECOVER_HINT}")
@@ -608,17 +644,54 @@ def _read_summary(file, size: int) -> tuple[_Directory, list[ChunkIndex]] | None
         return None
     if not len(_MAGIC) <= summary_start <= footer_offset:
         raise _Damaged(f"the footer points at a summary at byte {summary_start}, outside the file")
+    if footer_offset - summary_start > _MAX_SUMMARY:
+        raise _Damaged(f"the summary section is {footer_offset - summary_start} bytes, over the {_mib(_MAX_SUMMARY)} limit")
     file.seek(summary_start)
     summary = file.read(footer_offset - summary_start)
     if summary_crc and zlib.crc32(tail[: _FOOTER.size - 4], zlib.crc32(summary)) != summary_crc:
         raise _Damaged("the summary section fails its CRC check")
-    directory, chunk_indexes = _Directory(), []
+    directory, chunks = _Directory(), []
+    channel_sets: dict[frozenset[int], frozenset[int]] = {}  # one object per distinct set
     for opcode, start, end in _records(summary, summary_start):
         if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            _check_record_length(opcode, end - start, summary_start + start - _RECORD_HEAD.size)
             directory.add(opcode, summary[start:end])
         elif opcode == Opcode.CHUNK_INDEX:
-            chunk_indexes.append(ChunkIndex.read(ReadDataStream(BytesIO(summary[start:end]))))
-    return directory, chunk_indexes
+            entry = _chunk_entry(summary, start, end)
+            chunks.append(entry._replace(channels=channel_sets.setdefault(entry.channels, entry.channels)))
+            if len(chunks) > _MAX_TINY_CHUNKS:
+                problem = _too_many_tiny_chunks(len(chunks), size)
+                if problem is not None:
+                    raise _Damaged(problem)
+    _check_chunk_layout(chunks, summary_start)
+    return directory, chunks
+
+
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")  # message start time, end time, chunk offset, chunk length, map bytes
+_MAP_ENTRY = struct.Struct("<HQ")  # channel id, message index offset
+
+
+def _chunk_entry(summary: bytes, start: int, end: int) -> _ChunkEntry:
+    """The Chunk Index record body ``summary[start:end]`` as a :class:`_ChunkEntry`."""
+    start_time, _, offset, length, map_bytes = _CHUNK_INDEX_HEAD.unpack_from(summary, start)
+    first = start + _CHUNK_INDEX_HEAD.size
+    if map_bytes % _MAP_ENTRY.size or first + map_bytes > end:
+        raise _Damaged(f"a chunk index at byte {start} has a malformed channel map")
+    channels = frozenset(channel for channel, _ in _MAP_ENTRY.iter_unpack(summary[first : first + map_bytes]))
+    return _ChunkEntry(start_time, offset, length, channels)
+
+
+def _check_chunk_layout(chunks: list[_ChunkEntry], data_end: int) -> None:
+    """_Damaged unless each chunk lies in the data section and no two overlap."""
+    previous_end = len(_MAGIC)
+    for chunk in sorted(chunks, key=lambda c: c.offset):
+        end = chunk.offset + chunk.length
+        if chunk.offset < previous_end or end > data_end or chunk.length < _RECORD_HEAD.size + _CHUNK_HEAD.size:
+            where = "overlapping another chunk" if chunk.offset < previous_end and end <= data_end else "outside the data section"
+            raise _Damaged(f"the chunk index points at bytes {chunk.offset}..{end}, {where}")
+        if chunk.length > _RECORD_HEAD.size + _MAX_CHUNK:
+            raise _Damaged(f"the chunk at byte {chunk.offset} is {chunk.length} bytes long, over the {_mib(_MAX_CHUNK)} limit")
+        previous_end = end
 
 
 def _chunk_content(body: bytes, offset: int) -> tuple[int, bytes]:
@@ -628,19 +701,36 @@ def _chunk_content(body: bytes, offset: int) -> tuple[int, bytes]:
     compression = body[_CHUNK_HEAD.size : position].decode()
     (data_length,) = struct.unpack_from("<Q", body, position)
     data = body[position + 8 :]
-    if data_length != len(data) or uncompressed_size > _MAX_UNCOMPRESSED:
+    if data_length != len(data):
         raise _Damaged(f"the chunk at byte {offset} has inconsistent lengths")
-    if compression == "zstd":
-        content = zstandard.ZstdDecompressor().decompress(data, max_output_size=uncompressed_size)
-    elif compression == "lz4":
-        content = lz4.frame.decompress(data)
-    elif compression == "":
-        content = data
-    else:
+    if uncompressed_size > _MAX_CHUNK:
+        raise _Damaged(f"the chunk at byte {offset} declares {uncompressed_size} bytes, over the {_mib(_MAX_CHUNK)} limit")
+    if compression not in ("zstd", "lz4", ""):
         raise _Damaged(f"the chunk at byte {offset} has unknown compression {compression!r}")
+    content = _decompress(compression, data, uncompressed_size + 1)
+    if len(content) > uncompressed_size:
+        raise _Damaged(f"the chunk at byte {offset} expands past its declared {uncompressed_size} bytes")
     if len(content) != uncompressed_size or (crc and zlib.crc32(content) != crc):
         raise _Damaged(f"the chunk at byte {offset} fails its CRC check")
     return start_time, content
+
+
+def _decompress(compression: str, data: bytes, limit: int) -> bytes:
+    """At most ``limit`` bytes of ``data`` decompressed ("zstd", "lz4" or "" for none): a payload that
+    expands further (whatever its own frame header says) stops there."""
+    if compression == "":
+        return data[:limit]
+    if compression == "lz4":
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=limit)
+    parts, remaining = [], limit
+    with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as reader:
+        while remaining:
+            part = reader.read(remaining)
+            if not part:
+                break
+            parts.append(part)
+            remaining -= len(part)
+    return b"".join(parts)
 
 
 def _chunk_messages(content: bytes, directory: _Directory, topics: Iterable[str]) -> list[_RawMessage]:
@@ -663,22 +753,20 @@ def _indexed_batches(
     path: Path,
     size: int,
     directory: _Directory,
-    chunk_indexes: list[ChunkIndex],
+    chunks: list[_ChunkEntry],
     topics: frozenset[str],
     stats: ReadStats,
 ) -> Iterator[_Batch]:
-    """(chunk start time, messages) of the chunks that hold ``topics``, by start time, through the chunk index."""
-    wanted = {channel.id for channel in directory.channels.values() if channel.topic in topics}
-    chosen = [c for c in chunk_indexes if not c.message_index_offsets or wanted & c.message_index_offsets.keys()]
-    chosen.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    """(chunk start time, messages) of the chunks that hold ``topics``, by start time, through the chunk index
+    (whose entries :func:`_read_summary` checked to lie in the file, apart)."""
+    wanted = frozenset(channel.id for channel in directory.channels.values() if channel.topic in topics)
+    chosen = [c for c in chunks if not c.channels or not wanted.isdisjoint(c.channels)]
+    chosen.sort(key=lambda c: (c.start_time, c.offset))
     with open(path, "rb") as file:
-        for index in chosen:
-            offset, length = index.chunk_start_offset, index.chunk_length
-            if offset < len(_MAGIC) or offset + length > size or length < _RECORD_HEAD.size + _CHUNK_HEAD.size:
-                raise _Damaged(f"the chunk index points at bytes {offset}..{offset + length}, outside the file")
-            file.seek(offset)
-            yield index.message_start_time, _indexed_chunk(file.read(length), offset, directory, topics)
-            stats.bytes_used = max(stats.bytes_used, offset + length)
+        for chunk in chosen:
+            file.seek(chunk.offset)
+            yield chunk.start_time, _indexed_chunk(file.read(chunk.length), chunk.offset, directory, topics)
+            stats.bytes_used = max(stats.bytes_used, chunk.offset + chunk.length)
     stats.bytes_used = size
 
 
@@ -702,7 +790,7 @@ def _linear_batches(
     With ``recover``, a damaged or cut-off record ends the read (noted in
     ``stats``) instead of raising.
     """
-    position = len(_MAGIC)
+    position, chunks = len(_MAGIC), 0
     with open(path, "rb") as file:
         file.seek(position)
         while True:
@@ -713,8 +801,12 @@ def _linear_batches(
                     raise
                 stats.recovered, stats.stop_reason = True, str(error)
                 return
+            chunks += batch is not None and batch[2]
+            problem = _too_many_tiny_chunks(chunks, position) if chunks > _MAX_TINY_CHUNKS else None
+            if problem is not None:
+                raise OpereError(problem, path)
             if batch is not None:
-                yield batch
+                yield batch[:2]
             if end is None:  # past the footer
                 stats.bytes_used = size
                 return
@@ -722,7 +814,8 @@ def _linear_batches(
 
 
 def _next_batch(file, position: int, size: int, directory: _Directory, topics: frozenset[str]):
-    """Read the record at ``position``: (its batch of messages or None, its end offset; None after the footer)."""
+    """Read the record at ``position``: (its batch of messages and whether it is a chunk, or None; its end
+    offset, None after the footer)."""
     head = file.read(_RECORD_HEAD.size)
     if len(head) < _RECORD_HEAD.size:
         raise _Truncated(f"the file ends at byte {size}, before its footer")
@@ -740,18 +833,27 @@ def _next_batch(file, position: int, size: int, directory: _Directory, topics: f
         return None, end
     if opcode not in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL):
         raise _Damaged(f"unknown record type {opcode:#04x} at byte {position}")
+    _check_record_length(opcode, length, position)
     body = file.read(length)
     try:
         if opcode == Opcode.CHUNK:
             start_time, content = _chunk_content(body, position)
-            return (start_time, _chunk_messages(content, directory, topics)), end
+            return (start_time, _chunk_messages(content, directory, topics), True), end
         if opcode == Opcode.MESSAGE:
             messages = _chunk_messages(head + body, directory, topics)
-            return (_MESSAGE_HEAD.unpack_from(body)[2], messages), end
+            return (_MESSAGE_HEAD.unpack_from(body)[2], messages, False), end
         directory.add(opcode, body)
         return None, end
     except _PARSE_ERRORS as error:
         raise _Damaged(f"the record at byte {position} does not decode ({type(error).__name__}: {error})") from None
+
+
+def _check_record_length(opcode: int, length: int, position: int) -> None:
+    """_Damaged when a Chunk, Message, Schema or Channel record is longer than the reader holds."""
+    limit = _MAX_DIRECTORY_RECORD if opcode in (Opcode.SCHEMA, Opcode.CHANNEL) else _MAX_CHUNK
+    if length > limit:
+        kind = {Opcode.SCHEMA: "schema", Opcode.CHANNEL: "channel", Opcode.CHUNK: "chunk"}.get(opcode, "message")
+        raise _Damaged(f"the {kind} record at byte {position} is {length} bytes long, over the {_mib(limit)} limit")
 
 
 def _merge(batches: Iterable[_Batch]) -> Iterator[tuple[int, int, int, bytes]]:
@@ -764,15 +866,23 @@ def _merge(batches: Iterable[_Batch]) -> Iterator[tuple[int, int, int, bytes]]:
     heap: list[tuple[int, int, int, bytes]] = []
     order = itertools.count()
     released = -1
+    held = 0  # bytes the heap holds, bookkeeping included
     for start_time, messages in batches:
         while heap and heap[0][0] < start_time:
             item = heapq.heappop(heap)
             released = item[0]
+            held -= len(item[3]) + _MESSAGE_OVERHEAD
             yield item
         for log_time, channel_id, payload in messages:
             if log_time < released:
                 raise _Damaged("messages are out of log-time order across chunks")
             heapq.heappush(heap, (log_time, next(order), channel_id, payload))
+            held += len(payload) + _MESSAGE_OVERHEAD
+        if held > _MAX_HELD:
+            raise _Damaged(
+                f"chunks overlapping in time hold more than {_mib(_MAX_HELD)} of messages "
+                f"({len(heap)} messages not yet in log-time order)"
+            )
     while heap:
         yield heapq.heappop(heap)
 
@@ -1008,7 +1118,7 @@ def iter_sensor_stream(
     return _stream(batches, directory, decoder, required, path, stats)
 
 
-def _summary_or_raise(path: Path, size: int) -> tuple[_Directory, list[ChunkIndex]] | None:
+def _summary_or_raise(path: Path, size: int) -> tuple[_Directory, list[_ChunkEntry]] | None:
     """The file's summary (None without one, or without chunk indexes); OpereError when truncated or damaged."""
     try:
         with open(path, "rb") as file:
