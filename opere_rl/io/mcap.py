@@ -462,7 +462,7 @@ _FOOTER_AND_MAGIC = _FOOTER.size + len(_MAGIC)
 _MAX_CHUNK = 128 << 20
 _MAX_DIRECTORY_RECORD = 16 << 20
 _MAX_SUMMARY = 256 << 20
-_MAX_HELD = 512 << 20
+_MAX_HELD = 256 << 20
 _MESSAGE_OVERHEAD = 160
 #: A file of more than this many chunks that average under _MIN_MEAN_CHUNK bytes is refused: reading it
 #: costs per chunk, not per byte (a writer with a tiny chunk size, or a file built to stall the reader).
