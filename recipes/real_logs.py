@@ -15,7 +15,10 @@ only where a log has no camera, as the radish logs have none) is trained by MC
 regression on the other episodes of all logs together, then, on every held-out
 episode, a copy is adapted by TD(0) from the offline weights as the episode
 streams in. Ours w/o TD is the offline module, Ours w/ TD the adapted copy's
-prediction at each step before its update.
+prediction at each step before its update. Beside them, two baselines without
+images fitted on the same training episodes (:mod:`opere_rl.predictors`):
+Time-only, the mean training return at the same step index, and Coverage-only,
+a ridge regression on the step, the coverage counts and the frontier count.
 
 The defaults fit the four radish logs into about 3 minutes on a 2-core CPU:
 32-pixel map images, 3 epochs, one torch thread (on a shared 2-core machine a
@@ -28,12 +31,14 @@ gamma = 1 made the adapted values drift up through each episode.
 Writes to ``--out`` (default ``outputs/real_logs/<date-time>``; built in a
 temporary folder beside it and moved into place when complete):
 
-- ``results.json``: config, per log and overall NRMSE and R² w/ and w/o TD,
-  episodes and steps used for training and testing, seconds per stage;
-  ``results.md``: the table; ``config.json``: the settings.
+- ``results.json``: config, per log and overall NRMSE and R² w/ and w/o TD and
+  of the baselines (``baselines``: ``"Time-only"``, ``"Coverage-only"``; the
+  regression's fit under ``baseline_fit``), episodes and steps used for
+  training and testing, seconds per stage; ``results.md``: the table;
+  ``config.json``: the settings.
 - ``predictions.csv``: every held-out step's stamp, MC return and predictions.
-- ``figures/value_<log>.png``: predictions and ensemble spread against the MC
-  return over the held-out steps.
+- ``figures/value_<log>.png``: predictions (and the ensemble's spread) against
+  the MC return over the held-out steps.
 - ``logs/<log>_value.mcap``: a copy of each log (a CARMEN log as its MCAP
   conversion) with every original message and a JSON channel
   ``/exploration/value`` (one message per held-out step at its log time:
@@ -70,6 +75,7 @@ from opere_rl.io.trajectories import ReadReport
 from opere_rl.modules import MinEnsembleValue, set_output_scale
 from opere_rl.objectives import MCValueLoss
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.predictors import COVERAGE_ONLY, fit_baselines
 from opere_rl.training import OfflineTraining, torch_threads, train_offline
 
 from real_logs_utils import (
@@ -77,6 +83,7 @@ from real_logs_utils import (
     Predictions,
     ReadSettings,
     annotate_mcap,
+    baseline_inputs,
     as_mcap,
     check_logs,
     default_logs,
@@ -183,13 +190,30 @@ def train(
 
 @dataclass(frozen=True)
 class LogOutcome:
-    """One log's evaluation: its ``results.json`` entry, the held-out MC returns [T] and predictions, the CSV rows."""
+    """One log's evaluation: its ``results.json`` entry, the held-out MC returns [T] and predictions
+    (the baselines' float64 [T] by name), the CSV rows."""
 
     entry: dict
     truth: torch.Tensor
     online: Predictions
     offline: Predictions
+    baselines: dict[str, torch.Tensor]
     rows: list[dict]
+
+
+def fit_training_baselines(data: Sequence[LogData]) -> tuple[dict, dict]:
+    """The Time-only and Coverage-only predictors fitted on the training episodes of every log (those
+    the ensemble trains on), and what ``results.json`` records of the regression's fit."""
+    baselines = fit_baselines(torch.cat([baseline_inputs(e) for d in data for e in d.train]))
+    regression = baselines[COVERAGE_ONLY]
+    fit = {
+        COVERAGE_ONLY: {
+            "features": regression.feature_names,
+            "alpha": regression.alpha,
+            "cv_mse": {repr(a): e for a, e in regression.cv_errors.items()},
+        }
+    }
+    return baselines, fit
 
 
 def predict(config: Config, module: MinEnsembleValue, data: LogData, progress: bool) -> tuple[list[Predictions], list[Predictions], int]:
@@ -206,10 +230,15 @@ def predict(config: Config, module: MinEnsembleValue, data: LogData, progress: b
     return offline, online, skipped
 
 
-def evaluate_log(config: Config, module: MinEnsembleValue, data: LogData, work: Path, progress: bool) -> LogOutcome:
-    """Predict one log's held-out steps w/ and w/o TD, score them, and write its figure and annotated copy."""
+def evaluate_log(
+    config: Config, module: MinEnsembleValue, baselines: dict, data: LogData, work: Path, progress: bool
+) -> LogOutcome:
+    """Predict one log's held-out steps w/ and w/o TD and by the baselines, score them, and write its
+    figure and annotated copy."""
     start = time.perf_counter()
     offline, online, skipped = predict(config, module, data, progress)
+    held_out = torch.cat([baseline_inputs(e) for e in data.test])
+    baseline_values = {name: predictor.predict(held_out) for name, predictor in baselines.items()}
     predicted = time.perf_counter()
     truth, with_td, without_td = mc_truth(data.test), Predictions.cat(online), Predictions.cat(offline)
     name = data.log.name
@@ -224,6 +253,7 @@ def evaluate_log(config: Config, module: MinEnsembleValue, data: LogData, work: 
                   "test": int(truth.shape[0])},
         "with_td": scores(with_td.value, truth),
         "without_td": scores(without_td.value, truth),
+        "baselines": {name: scores(values, truth) for name, values in baseline_values.items()},
         "td_skipped_updates": skipped,
         "figure": f"figures/value_{name}.png",
         "annotated_log": f"logs/{name}_value.mcap",
@@ -231,10 +261,10 @@ def evaluate_log(config: Config, module: MinEnsembleValue, data: LogData, work: 
     records = value_records(data.test, online, offline)
     counts = annotate_mcap(data.mcap, work / entry["annotated_log"], records, progress=progress, desc=name)
     entry["annotated_messages"] = dict(sorted(counts.items()))
-    plot_values(work / entry["figure"], name, data.test, with_td, without_td, entry, data.log.carmen)
+    plot_values(work / entry["figure"], name, data.test, with_td, without_td, baseline_values, entry, data.log.carmen)
     entry["seconds"] = {"read": data.seconds, "online": predicted - start, "write": time.perf_counter() - predicted}
-    rows = list(prediction_rows(name, data.test, online, offline))
-    return LogOutcome(entry, truth, with_td, without_td, rows)
+    rows = list(prediction_rows(name, data.test, online, offline, baseline_values))
+    return LogOutcome(entry, truth, with_td, without_td, baseline_values, rows)
 
 
 def mc_truth(episodes: Sequence[TensorDict]) -> torch.Tensor:
@@ -251,6 +281,9 @@ def overall(outcomes: Sequence[LogOutcome]) -> dict:
         "steps": {k: sum(e["steps"][k] for e in entries) for k in ("read", "train", "test")},
         "with_td": scores(torch.cat([o.online.value for o in outcomes]), truth),
         "without_td": scores(torch.cat([o.offline.value for o in outcomes]), truth),
+        "baselines": {
+            name: scores(torch.cat([o.baselines[name] for o in outcomes]), truth) for name in outcomes[0].baselines
+        },
     }
 
 
@@ -273,18 +306,22 @@ def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = 
             in_keys = state_keys(data)
             module, history = train(config, data, in_keys, work, progress)
             trained = time.perf_counter()
+            baselines, baseline_fit = fit_training_baselines(data)
+            fitted = time.perf_counter()
             (work / "figures").mkdir()
             (work / "logs").mkdir()
-            outcomes = [evaluate_log(config, module, d, work, progress) for d in data]
+            outcomes = [evaluate_log(config, module, baselines, d, work, progress) for d in data]
         results = {
             "config": asdict(config),
             "state_keys": list(in_keys),
             "train_history": history,
+            "baseline_fit": baseline_fit,
             "logs": {d.log.name: o.entry for d, o in zip(data, outcomes)},
             "overall": overall(outcomes),
         }
         results["overall"]["seconds"] = {
-            "read": read - start, "train": trained - read, "evaluate": time.perf_counter() - trained,
+            "read": read - start, "train": trained - read, "baselines": fitted - trained,
+            "evaluate": time.perf_counter() - fitted,
             "total": time.perf_counter() - start,
         }
         write_results(work, config, results, outcomes)

@@ -1,6 +1,6 @@
 """Helpers of ``recipes/real_logs.py``: logs → fixed-length episodes, the value
-module, offline and online predictions, scores, and the outputs (table, figures,
-annotated MCAP copies).
+module, offline and online predictions, the baselines' inputs, scores, and the
+outputs (table, figures, annotated MCAP copies).
 
 Every episode here is a flat TensorDict ``[T]`` in the key contract
 (:mod:`opere_rl.keys`) with ``stamp`` float64 [] (log time, s) and
@@ -36,6 +36,7 @@ from opere_rl.metrics import nrmse, r2_score
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.online.streams import trajectory_transitions
+from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 from opere_rl.rewards import mc_returns
 
 #: The real CARMEN logs beside the checkout (``../shared/data/radish``; ``OPERE_SHARED_DATA`` moves it).
@@ -43,6 +44,13 @@ DEFAULT_LOG_DIR = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolv
 DEFAULT_LOG_GLOB = "*.clf.bz2"
 LOG_SUFFIXES = (".clf.bz2", ".clf", ".mcap")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+#: What the baselines read of a step (:mod:`opere_rl.predictors`).
+BASELINE_KEYS = (keys.STEP, keys.EPISODE, keys.MC_RETURN, keys.COVERAGE, keys.CANDIDATES, keys.CANDIDATE_MASK)
+#: The methods of the table and the figure, in their order: the baselines, then Ours.
+METHODS = (TIME_ONLY, COVERAGE_ONLY, "Ours w/o TD", "Ours w/ TD")
+#: predictions.csv columns of the baselines.
+BASELINE_COLUMNS = {TIME_ONLY: "time_only", COVERAGE_ONLY: "coverage_only"}
 
 VALUE_TOPIC = "/exploration/value"
 VALUE_SCHEMA_NAME = "opere_rl/ExplorationValue"
@@ -244,6 +252,11 @@ def online_predictions(adapter: OnlineTDAdapter, episode: TensorDictBase, bar: t
     return Predictions(torch.stack(values), members, members.std(dim=-1, correction=0))
 
 
+def baseline_inputs(episode: TensorDictBase) -> TensorDictBase:
+    """The keys the baselines read (those of :data:`BASELINE_KEYS` the episode has; the predictors name a missing one)."""
+    return episode.select(*BASELINE_KEYS, strict=False)
+
+
 def scores(pred: torch.Tensor, true: torch.Tensor) -> dict[str, float | None]:
     """NRMSE (by the range of the truth) and R² of ``pred`` against ``true``; None where undefined (constant truth)."""
     out = {}
@@ -369,9 +382,14 @@ def write_predictions_csv(path: Path, rows: Iterable[dict]) -> None:
 
 
 def prediction_rows(
-    name: str, episodes: Sequence[TensorDictBase], online: Sequence[Predictions], offline: Sequence[Predictions]
+    name: str,
+    episodes: Sequence[TensorDictBase],
+    online: Sequence[Predictions],
+    offline: Sequence[Predictions],
+    baselines: dict[str, torch.Tensor],
 ) -> Iterator[dict]:
-    """The ``predictions.csv`` rows of one log's held-out steps."""
+    """The ``predictions.csv`` rows of one log's held-out steps (``baselines``: name → [sum T] over ``episodes``)."""
+    row = 0
     for episode, with_td, without_td in zip(episodes, online, offline):
         for t in range(episode.shape[0]):
             yield {
@@ -384,32 +402,53 @@ def prediction_rows(
                 "std": repr(float(with_td.std[t])),
                 "offline_value": repr(float(without_td.value[t])),
                 "offline_std": repr(float(without_td.std[t])),
+                **{BASELINE_COLUMNS[method]: repr(float(values[row])) for method, values in baselines.items()},
             }
+            row += 1
 
 
 def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
 
+def _cell(score: dict, best: bool) -> str:
+    text = f"{_fmt(score['nrmse'])} / {_fmt(score['r2'])}"
+    return f"**{text}**" if best else text
+
+
+def method_scores(entry: dict) -> dict[str, dict]:
+    """A ``results.json`` entry's scores by method name, in :data:`METHODS` order."""
+    return {**entry["baselines"], "Ours w/o TD": entry["without_td"], "Ours w/ TD": entry["with_td"]}
+
+
 def results_markdown(results: dict) -> str:
-    """The results table: NRMSE and R² of Ours w/ and w/o TD per log and overall."""
+    """The results table: NRMSE and R² of the baselines and of Ours w/o and w/ TD, per log and overall
+    (bold: the lowest NRMSE of the row)."""
+    config = results["config"]
     lines = [
         "# Real logs: value prediction against Monte-Carlo returns",
         "",
-        f"State: {', '.join(results['state_keys'])}; episodes of {results['config']['episode_steps']} steps "
-        f"at {results['config']['rate_hz']:g} Hz, the last {results['config']['test_fraction']:g} of each log held out; "
-        f"NRMSE normalised by the range of the MC returns.",
+        f"State: {', '.join(results['state_keys'])}; episodes of {config['episode_steps']} steps "
+        f"at {config['rate_hz']:g} Hz, the last {config['test_fraction']:g} of each log held out; "
+        "NRMSE normalised by the range of the MC returns. Baselines without images, fitted on the same "
+        "training episodes: Time-only, the mean training return at the same step; Coverage-only, a ridge "
+        "regression on the step, coverage counts and frontier count.",
         "",
-        "| log | train episodes | test episodes | test steps | NRMSE w/o TD | R² w/o TD | NRMSE w/ TD | R² w/ TD |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| log | train episodes | test episodes | test steps | " + " | ".join(f"{m} NRMSE / R²" for m in METHODS) + " |",
+        "|---|---:|---:|---:|" + "---:|" * len(METHODS),
     ]
     rows = [(name, entry) for name, entry in results["logs"].items()] + [("**overall**", results["overall"])]
     for name, entry in rows:
-        without, with_td = entry["without_td"], entry["with_td"]
+        methods = method_scores(entry)
+        errors = [s["nrmse"] for s in methods.values() if s["nrmse"] is not None]
+        cells = [_cell(s, s["nrmse"] is not None and s["nrmse"] == min(errors)) for s in methods.values()]
         lines.append(
             f"| {name} | {entry['episodes']['train']} | {entry['episodes']['test']} | {entry['steps']['test']} | "
-            f"{_fmt(without['nrmse'])} | {_fmt(without['r2'])} | {_fmt(with_td['nrmse'])} | {_fmt(with_td['r2'])} |"
+            + " | ".join(cells) + " |"
         )
+    fit = results["baseline_fit"][COVERAGE_ONLY]
+    lines += ["", f"Coverage-only: features {', '.join(fit['features'])} (standardised, with squares and products); "
+              f"ridge strength {fit['alpha']:g} by leave-one-episode-out cross-validation."]
     if any(entry.get("raw_odometry") for entry in results["logs"].values()):
         lines += ["", "CARMEN logs carry raw odometry poses: their maps blur where the odometry drifted."]
     return "\n".join(lines) + "\n"
@@ -421,10 +460,12 @@ def plot_values(
     episodes: Sequence[TensorDictBase],
     online: Predictions,
     offline: Predictions,
+    baselines: dict[str, torch.Tensor],
     result: dict,
     raw_odometry: bool,
 ) -> None:
-    """Predicted values w/ and w/o TD (lines; shaded: the members' range) against the MC return over the held-out steps."""
+    """Predicted values w/ and w/o TD (lines; shaded: the members' range) and the baselines' (dashed)
+    against the MC return over the held-out steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -435,6 +476,10 @@ def plot_values(
     truth = torch.cat([e[keys.MC_RETURN][:, 0] for e in episodes]).numpy()
     figure, axes = plt.subplots(figsize=(10, 4), layout="constrained")
     axes.plot(seconds, truth, color="black", linewidth=1.5, label="MC return")
+    for (label, values), colour in zip(baselines.items(), ("tab:green", "tab:purple")):
+        entry = result["baselines"][label]
+        axes.plot(seconds, values.numpy(), color=colour, linewidth=1.0, linestyle="--",
+                  label=f"{label} (NRMSE {_fmt(entry['nrmse'])}, R² {_fmt(entry['r2'])})")
     for label, colour, predictions, entry in (
         ("Ours w/o TD", "tab:blue", offline, result["without_td"]),
         ("Ours w/ TD", "tab:orange", online, result["with_td"]),

@@ -1,6 +1,7 @@
-"""recipes/real_logs.py on an excerpt of the real Intel log: results, the annotated MCAP copy
-(every original message kept, one ``/exploration/value`` message per held-out step, equal to
-predictions recomputed here), determinism, and bad input."""
+"""recipes/real_logs.py on an excerpt of the real Intel log: results, the baselines (recomputed
+here from the log read again), the annotated MCAP copy (every original message kept, one
+``/exploration/value`` message per held-out step, equal to predictions recomputed here),
+determinism, and bad input."""
 
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from opere_rl.io.convert import carmen_to_mcap
 from opere_rl.io.mcap import stamp_to_ns
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.predictors import CoverageOnlyPredictor
 from opere_rl.rewards import mc_returns
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
@@ -76,7 +78,7 @@ def messages_by_topic(path: Path) -> dict[str, list[tuple[int, int, int, bytes]]
 
 
 def held_out_episodes(excerpt: Path, config: dict, ids: list[int]) -> list:
-    """The held-out episodes read again from the log with the run's settings, with their MC returns."""
+    """Episodes ``ids`` read again from the log with the run's settings, with their MC returns."""
     trajectory = read_trajectory(
         excerpt, rate_hz=config["rate_hz"], episode_steps=config["episode_steps"], map_size=config["map_size"],
         max_gap_s=config["max_gap_s"], stamps=True,
@@ -125,28 +127,55 @@ def test_results_hold_finite_scores_for_the_held_out_episodes(run, results, pred
     assert entry["steps"]["test"] == TEST_STEPS and entry["steps"]["train"] == 7 * 24
     assert entry["steps"]["read"] > 10 * 24  # the short tail was read, then dropped
     for scored in (entry, results["overall"]):
-        for variant in ("with_td", "without_td"):
-            assert set(scored[variant]) == {"nrmse", "r2"}
-            assert all(math.isfinite(v) for v in scored[variant].values())
+        for variant in (scored["with_td"], scored["without_td"], *scored["baselines"].values()):
+            assert set(variant) == {"nrmse", "r2"}
+            assert all(math.isfinite(v) for v in variant.values())
+        assert list(scored["baselines"]) == ["Time-only", "Coverage-only"]
     assert math.isfinite(results["overall"]["seconds"]["total"])
     assert len(results["train_history"]) == 1
     # The scores are those of predictions.csv against its MC returns (computed here with numpy).
     truth = np.array([float(r["mc_return"]) for r in predictions])
-    for variant, column in (("with_td", "value"), ("without_td", "offline_value")):
+    scored = {**{v: entry[v] for v in ("with_td", "without_td")}, **entry["baselines"]}
+    for variant, column in (("with_td", "value"), ("without_td", "offline_value"),
+                            ("Time-only", "time_only"), ("Coverage-only", "coverage_only")):
         pred = np.array([float(r[column]) for r in predictions])
         rmse = np.sqrt(np.mean((pred - truth) ** 2))
-        assert entry[variant]["nrmse"] == pytest.approx(rmse / (truth.max() - truth.min()), rel=1e-6)
+        assert scored[variant]["nrmse"] == pytest.approx(rmse / (truth.max() - truth.min()), rel=1e-6)
         r2 = 1 - np.sum((truth - pred) ** 2) / np.sum((truth - truth.mean()) ** 2)
-        assert entry[variant]["r2"] == pytest.approx(r2, rel=1e-6, abs=1e-9)
+        assert scored[variant]["r2"] == pytest.approx(r2, rel=1e-6, abs=1e-9)
+    assert results["overall"]["baselines"] == entry["baselines"]  # one log: overall is that log
     # TD adapted the value: w/ TD differs from w/o TD, though both start each episode from the offline weights.
     first = [r for r in predictions if r["step"] == "0"]
     assert all(abs(float(r["value"]) - float(r["offline_value"])) < 1e-4 for r in first)
     assert any(abs(float(r["value"]) - float(r["offline_value"])) > 1e-3 for r in predictions)
     table = (run / "results.md").read_text()
     assert f"| {NAME} | 7 | 3 | 72 |" in table and "raw odometry" in table
+    header = next(line for line in table.splitlines() if line.startswith("| log |"))
+    assert header.index("Time-only") < header.index("Coverage-only") < header.index("Ours w/o TD") < header.index("Ours w/ TD")
+    cells = next(line for line in table.splitlines() if line.startswith(f"| {NAME} |")).split(" | ")[4:]
+    time_only = entry["baselines"]["Time-only"]
+    assert cells[0].strip("* ") == f"{time_only['nrmse']:.3f} / {time_only['r2']:.3f}"
     assert (run / "figures" / f"value_{NAME}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (run / "metrics" / "scalars" / "train" / "loss_value.csv").exists()
     assert not list(run.parent.glob(".*"))  # no temporary folder left beside the output
+
+
+def test_baselines_are_fitted_on_the_training_episodes(excerpt, results, predictions):
+    """Time-only: the per-step means of the training episodes' MC returns, computed here from the log
+    read again; Coverage-only: the regression refitted here on those episodes."""
+    config = results["config"]
+    train = held_out_episodes(excerpt, config, list(range(results["logs"][NAME]["episodes"]["train"])))
+    test = held_out_episodes(excerpt, config, results["logs"][NAME]["episodes"]["test_ids"])
+    returns = np.stack([e[keys.MC_RETURN][:, 0].double().numpy() for e in train])  # [episodes, steps]
+    per_step = returns.sum(axis=0) / len(train)
+    expected = np.concatenate([per_step[e[keys.STEP].numpy()] for e in test])
+    np.testing.assert_allclose([float(r["time_only"]) for r in predictions], expected, rtol=1e-12)
+    regression = CoverageOnlyPredictor().fit(torch.cat(train))
+    fit = results["baseline_fit"]["Coverage-only"]
+    assert fit["alpha"] == regression.alpha and fit["features"] == regression.feature_names
+    assert fit["cv_mse"] == {repr(a): e for a, e in regression.cv_errors.items()}
+    coverage_only = regression.predict(torch.cat(test)).numpy()
+    np.testing.assert_allclose([float(r["coverage_only"]) for r in predictions], coverage_only, rtol=1e-12)
 
 
 def test_annotated_copy_keeps_every_original_message(run, excerpt, tmp_path):
