@@ -18,6 +18,7 @@ import io
 import itertools
 import math
 import struct
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -150,6 +151,12 @@ _BOOL = struct.Struct("<?")
 _FLOAT32 = 7  # sensor_msgs/PointField datatypes
 _FLOAT_FORMATS = {_FLOAT32: "f4", 8: "f8"}
 _IMAGE_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+#: Bounds a message must keep to be decoded: pixels of an image (8K is 33 M), beams of a scan.
+MAX_IMAGE_PIXELS = 64_000_000
+MAX_SCAN_BEAMS = 1_000_000
+#: The fewest payload bytes one element of these sequences takes (bounds a declared count by the payload).
+_MIN_POINT_FIELD_BYTES = 4 + 1 + 4 + 1 + 3 + 4  # name (length, NUL), offset, datatype, pad, count
+_MIN_TRANSFORM_BYTES = 8 + 5 + 5 + 56  # stamp, two frame names (length, NUL), 7 float64
 
 
 class MessageDecodeError(ValueError):
@@ -227,6 +234,13 @@ class _CdrReader:
         if self.pos > len(self.data):
             raise MessageDecodeError("payload ends inside a field")
 
+    def count(self, min_bytes: int) -> int:
+        """A sequence's element count, checked against the bytes left (each element takes ``min_bytes``)."""
+        (count,) = self.unpack(_U32, 4)
+        if count * min_bytes > len(self.data) - self.pos:
+            raise MessageDecodeError(f"a sequence of {count} elements runs past the {len(self.data)}-byte payload")
+        return count
+
     def string(self) -> str:
         (length,) = self.unpack(_U32, 4)
         raw = self.data[self.pos : self.pos + length]
@@ -237,10 +251,12 @@ class _CdrReader:
 
     def sequence(self, dtype: str) -> np.ndarray:
         """A sequence of primitives of numpy ``dtype`` (a read-only view of the payload)."""
-        (count,) = self.unpack(_U32, 4)
         itemsize = np.dtype(dtype).itemsize
+        count = self.count(itemsize)
         if count:
             self.align(itemsize)
+            if self.pos + count * itemsize > len(self.data):
+                raise MessageDecodeError(f"a sequence of {count} elements runs past the {len(self.data)}-byte payload")
         array = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.pos) if count else np.zeros(0, dtype)
         self.pos += count * itemsize
         return array
@@ -353,9 +369,31 @@ def decode_laser_scan(data: bytes, stamp: float) -> tuple[int, LaserScan]:
     reader = _CdrReader(data)
     header_ns, frame_id = reader.header()
     angle_min, _, angle_increment, _, _, range_min, range_max = reader.unpack(_F32x7, 4)
-    ranges = reader.sequence("<f4").copy()
+    ranges = reader.sequence("<f4")
     reader.sequence("<f4")  # intensities
-    return header_ns, LaserScan(stamp, angle_min, angle_increment, range_min, range_max, ranges, frame_id)
+    scan = LaserScan(stamp, angle_min, angle_increment, range_min, range_max, ranges.copy(), frame_id)
+    problem = scan_problem(scan)
+    if problem is not None:
+        raise MessageDecodeError(problem)
+    return header_ns, scan
+
+
+def scan_problem(scan: LaserScan) -> str | None:
+    """Why ``scan``'s geometry cannot be mapped, or None: at most :data:`MAX_SCAN_BEAMS` beams, finite
+    angles, a non-zero ``angle_increment`` (with more than one beam) and beams spanning at most one turn,
+    ``0 <= range_min <= range_max``, range_min finite."""
+    beams = len(scan.ranges)
+    if beams > MAX_SCAN_BEAMS:
+        return f"scan of {beams} ranges, more than {MAX_SCAN_BEAMS}"
+    if not (math.isfinite(scan.angle_min) and math.isfinite(scan.angle_increment)):
+        return f"scan angles are not finite (angle_min {scan.angle_min}, angle_increment {scan.angle_increment})"
+    if beams > 1 and scan.angle_increment == 0:
+        return f"scan of {beams} ranges has angle_increment 0 (every beam in one direction)"
+    if abs(scan.angle_increment) * (beams - 1) > 2 * math.pi * (1 + 1e-6):
+        return f"scan of {beams} ranges at angle_increment {scan.angle_increment} spans more than one turn"
+    if not (0 <= scan.range_min <= scan.range_max) or math.isinf(scan.range_min):
+        return f"scan range limits must satisfy 0 <= range_min <= range_max, got {scan.range_min}, {scan.range_max}"
+    return None
 
 
 def decode_odometry(data: bytes, stamp: float) -> tuple[int, Pose2D]:
@@ -363,9 +401,19 @@ def decode_odometry(data: bytes, stamp: float) -> tuple[int, Pose2D]:
     reader = _CdrReader(data)
     header_ns, frame_id = reader.header()
     child_frame_id = reader.string()
-    x, y, _, qx, qy, qz, qw = reader.unpack(_F64x7, 8)
+    pose = reader.unpack(_F64x7, 8)
     reader.skip(len(_ZERO_COVARIANCE_TWIST), 8)
+    _check_transform(pose, "odometry pose")
+    x, y, _, qx, qy, qz, qw = pose
     return header_ns, Pose2D(stamp, x, y, yaw_of(qx, qy, qz, qw), frame_id, child_frame_id)
+
+
+def _check_transform(transform: tuple[float, ...], what: str) -> None:
+    """MessageDecodeError unless (tx, ty, tz, qx, qy, qz, qw) is finite with a non-zero quaternion."""
+    if not all(math.isfinite(value) for value in transform):
+        raise MessageDecodeError(f"{what} is not finite: {transform}")
+    if not any(transform[3:]):
+        raise MessageDecodeError(f"{what} has a zero quaternion")
 
 
 def decode_compressed_image(data: bytes, stamp: float) -> tuple[int, CameraFrame]:
@@ -377,11 +425,26 @@ def decode_compressed_image(data: bytes, stamp: float) -> tuple[int, CameraFrame
     reader.string()  # format: the bytes' own signature tells PNG from JPEG
     encoded = reader.sequence("u1").tobytes()
     try:
-        with Image.open(io.BytesIO(encoded)) as image:
-            pixels = np.asarray(image.convert("RGB"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the size is checked below
+            with Image.open(io.BytesIO(encoded)) as image:
+                _check_pixels(*image.size)
+                pixels = np.asarray(image.convert("RGB"))
+    except Image.DecompressionBombError as error:  # over twice Pillow's own limit, raised while opening
+        raise MessageDecodeError(f"compressed image over the {MAX_IMAGE_PIXELS}-pixel limit ({error})") from None
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as error:
         raise MessageDecodeError(f"undecodable compressed image ({error})") from None
+    if pixels.shape[:2] != (image.size[1], image.size[0]):
+        raise MessageDecodeError(f"compressed image decodes to {pixels.shape[:2]}, not its declared {image.size}")
     return header_ns, CameraFrame(stamp, np.ascontiguousarray(pixels), frame_id)
+
+
+def _check_pixels(width: int, height: int) -> None:
+    """MessageDecodeError for an empty image or one over :data:`MAX_IMAGE_PIXELS`."""
+    if width < 1 or height < 1:
+        raise MessageDecodeError(f"image of {width}x{height} pixels is empty")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise MessageDecodeError(f"image of {width}x{height} pixels, over the {MAX_IMAGE_PIXELS}-pixel limit")
 
 
 def decode_image(data: bytes, stamp: float) -> tuple[int, CameraFrame]:
@@ -398,8 +461,12 @@ def decode_image(data: bytes, stamp: float) -> tuple[int, CameraFrame]:
         raise MessageDecodeError(
             f"unsupported image encoding {encoding!r} (supported: {', '.join(_IMAGE_CHANNELS)})"
         )
-    if step < width * channels or pixels.size < step * height:
-        raise MessageDecodeError(f"image data of {pixels.size} bytes does not hold {height} rows of step {step}")
+    _check_pixels(width, height)
+    if step < width * channels or pixels.size != step * height:
+        raise MessageDecodeError(
+            f"image data of {pixels.size} bytes is not {height} rows of step {step} "
+            f"({width} pixels x {channels} channels of {encoding} a row)"
+        )
     rows = pixels[: step * height].reshape(height, step)[:, : width * channels].reshape(height, width, channels)
     if encoding == "bgr8":
         rows = rows[..., ::-1]
@@ -410,9 +477,8 @@ def decode_image(data: bytes, stamp: float) -> tuple[int, CameraFrame]:
 
 def _point_fields(reader: _CdrReader) -> dict[str, tuple[int, int]]:
     """The PointField[] sequence: name -> (offset, datatype)."""
-    (count,) = reader.unpack(_U32, 4)
     fields = {}
-    for _ in range(count):
+    for _ in range(reader.count(_MIN_POINT_FIELD_BYTES)):
         name = reader.string()
         offset, datatype, _ = reader.unpack(_POINT_FIELD_TAIL, 4)
         fields[name] = (offset, datatype)
@@ -446,8 +512,11 @@ def decode_point_cloud(data: bytes, stamp: float, height_band: tuple[float, floa
     point_step, row_step = reader.unpack(_IMAGE_SHAPE, 4)
     raw = reader.sequence("u1")
     dtype = _xyz_dtype(fields, point_step, big_endian)
-    if row_step < width * point_step or raw.size < row_step * height:
-        raise MessageDecodeError(f"cloud data of {raw.size} bytes does not hold {height} rows of {width} points")
+    if row_step < width * point_step or raw.size != row_step * height:
+        raise MessageDecodeError(
+            f"cloud data of {raw.size} bytes is not {height} rows of row_step {row_step} "
+            f"({width} points of point_step {point_step} a row)"
+        )
     rows = np.ascontiguousarray(raw[: row_step * height].reshape(height, row_step)[:, : width * point_step])
     structured = rows.view(dtype).reshape(-1)
     points = np.stack([structured["x"], structured["y"], structured["z"]], axis=1).astype(np.float32)
@@ -473,12 +542,13 @@ def decode_occupancy_grid(data: bytes, stamp: float) -> tuple[int, OccupancyMap]
 def decode_tf_message(data: bytes) -> list[StampedTransform]:
     """tf2_msgs/msg/TFMessage -> its transforms."""
     reader = _CdrReader(data)
-    (count,) = reader.unpack(_U32, 4)
     transforms = []
-    for _ in range(count):
+    for _ in range(reader.count(_MIN_TRANSFORM_BYTES)):
         stamp_ns, parent = reader.header()
         child = reader.string()
-        transforms.append(StampedTransform(parent, child, stamp_ns, reader.unpack(_F64x7, 8)))
+        transform = reader.unpack(_F64x7, 8)
+        _check_transform(transform, f"transform {parent} -> {child}")
+        transforms.append(StampedTransform(parent, child, stamp_ns, transform))
     return transforms
 
 
