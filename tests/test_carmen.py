@@ -151,14 +151,18 @@ GOOD_FLASER = flaser([1.0, 2.0, 3.0], (0, 0, 0), (0, 0, 0), 1.1)
     [
         (GOOD_FLASER.replace("FLASER 3 ", "FLASER 4 "), r"line 3: FLASER with n=4 readings expects 15 fields.*got 14"),
         (GOOD_FLASER + " extra", r"line 3: FLASER with n=3 readings expects 14 fields.*got 15"),
-        (GOOD_FLASER.replace("FLASER 3 1.00", "FLASER 3 abc"), r"line 3: FLASER: non-numeric field.*abc"),
+        (GOOD_FLASER.replace("FLASER 3 1.00", "FLASER 3 abc"), r"line 3: FLASER: bad field.*abc"),
         (GOOD_FLASER.replace("FLASER 3 ", "FLASER three "), r"line 3: FLASER: the reading count must be an integer"),
         ("FLASER", r"line 3: FLASER: the reading count n is missing"),
         ("FLASER 1 1.0 0 0 0 0 0 0 1.0 nohost 1.0", r"line 3: FLASER: expected at least 2 readings, got n=1"),
         (GOOD_ODOM.replace(" nohost", ""), r"line 3: ODOM expects 10 fields.*got 9"),
-        (GOOD_ODOM.replace("ODOM 0.000000", "ODOM x"), r"line 3: ODOM: non-numeric field.*'x'"),
-        (GOOD_ODOM.replace("nohost -99", "nohost later"), r"line 3: ODOM: non-numeric field.*later"),
+        (GOOD_ODOM.replace("ODOM 0.000000", "ODOM x"), r"line 3: ODOM: bad field.*'x'"),
+        (GOOD_ODOM.replace("nohost -99", "nohost later"), r"line 3: ODOM: bad field.*later"),
         ("PARAM lonely", r"line 3: PARAM expects at least 3 fields"),
+        (GOOD_ODOM.replace("ODOM 0.000000", "ODOM nan"), r"line 3: ODOM: bad field \(a pose or stamp field is not finite: nan"),
+        (GOOD_ODOM.replace("ODOM 0.000000 0.000000", "ODOM 0.000000 inf"), r"line 3: ODOM: bad field .*not finite"),
+        (flaser([1.0, 2.0], (0, 0, 0), (0, float("nan"), 0), 1.1), r"line 3: FLASER: bad field .*not finite"),
+        (flaser([1.0, 2.0], (0, 0, 0), (0, 0, 0), float("inf")), r"line 3: FLASER: bad field .*not finite"),
     ],
 )
 @pytest.mark.parametrize("compress", [False, True])

@@ -190,7 +190,7 @@ def _parse_flaser(
         ranges = np.array(fields[2:tail], dtype=np.float32)
         _x, _y, _theta, odom_x, odom_y, odom_theta, stamp, _logger_stamp = _numbers(fields[tail : tail + 7] + fields[-1:])
     except ValueError as error:
-        raise OpereError(f"line {lineno}: FLASER: non-numeric field ({error})", path) from None
+        raise OpereError(f"line {lineno}: FLASER: bad field ({error})", path) from None
     ranges[ranges >= no_return_m] = np.inf
     increment = math.pi / n if n % 2 == 0 else math.pi / (n - 1)
     pose = Pose2D(stamp=stamp, x=odom_x, y=odom_y, yaw=odom_theta)
@@ -216,13 +216,16 @@ def _parse_odom(fields: list[str], path: str | PathLike, lineno: int) -> Pose2D:
     try:
         x, y, theta, _tv, _rv, _accel, stamp, _logger_stamp = _numbers(fields[1:8] + fields[9:])
     except ValueError as error:
-        raise OpereError(f"line {lineno}: ODOM: non-numeric field ({error})", path) from None
+        raise OpereError(f"line {lineno}: ODOM: bad field ({error})", path) from None
     return Pose2D(stamp=stamp, x=x, y=y, yaw=theta)
 
 
 def _numbers(fields: list[str]) -> list[float]:
-    """The fields as floats (ValueError on a non-numeric one)."""
-    return [float(v) for v in fields]
+    """The fields as finite floats (ValueError on a non-numeric, NaN or infinite one)."""
+    numbers = [float(v) for v in fields]
+    if not all(math.isfinite(v) for v in numbers):
+        raise ValueError(f"a pose or stamp field is not finite: {' '.join(fields)}")
+    return numbers
 
 
 def _parse_param(fields: list[str], params: dict[str, str], path: str | PathLike, lineno: int) -> None:

@@ -934,6 +934,16 @@ class _TfTree:
         self.fixed, self.base = fixed, base
         self.edges: dict[str, tuple[str, tuple[float, ...]]] = {}
 
+    def link(self, parent: str, child: str, transform: tuple[float, ...]) -> None:
+        """Set ``child``'s transform to ``parent``; ValueError where the link would close a cycle."""
+        frames, frame = [child], parent
+        while frame in self.edges and frame != child:
+            frames.append(frame)
+            frame = self.edges[frame][0]
+        if frame == child:
+            raise ValueError(f"TF frames form a cycle: {' -> '.join([*frames, child])}")
+        self.edges[child] = (parent, transform)
+
     def chain(self) -> list[str] | None:
         """The frames from ``base`` up to (not including) ``fixed``; None while a link is missing."""
         frames, frame = [], self.base
@@ -1023,7 +1033,7 @@ class _StreamDecoder:
             for transform in transforms:
                 if not static:
                     self._check_order(f"{topic} {transform.parent}->{transform.child}", transform.stamp_ns)
-                tree.edges[transform.child] = (transform.parent, transform.transform)
+                tree.link(transform.parent, transform.child, transform.transform)
             frames = tree.chain()
             if frames is None or not any(transform.child in frames for transform in transforms):
                 return None
