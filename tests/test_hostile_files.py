@@ -10,6 +10,7 @@ the growth of the peak while reading a case is what the case costs.
 from __future__ import annotations
 
 import json
+import math
 import struct
 import subprocess
 import sys
@@ -319,3 +320,203 @@ def test_fewer_tiny_chunks_still_read(tmp_path):
     for options in ({}, {"recover": True}):
         stamps = [m.stamp for m in iter_sensor_stream(path, SCAN_TOPICS, **options)]
         assert stamps == [i / 1e9 for i in range(1000)]
+
+
+# -- payloads ------------------------------------------------------------------------
+
+
+def payload_file(path: Path, messages: list[tuple[str, str, bytes]]) -> Path:
+    """An MCAP of raw CDR ``messages`` (topic, type, payload), one per 10 ms, written by mcap's own writer."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="ros2")
+        channels, schemas = {}, {}
+        for number, (topic, type_name, payload) in enumerate(messages):
+            if type_name not in schemas:
+                text = ros2_msgs.MESSAGE_DEFINITIONS[type_name].encode()
+                schemas[type_name] = writer.register_schema(type_name, "ros2msg", text)
+            if topic not in channels:
+                channels[topic] = writer.register_channel(topic, "cdr", schemas[type_name])
+            stamp = 10_000_000 * (number + 1)
+            writer.add_message(channels[topic], log_time=stamp, data=payload, publish_time=stamp)
+        writer.finish()
+    return path
+
+
+def with_pose(topic: str, type_name: str, payload: bytes) -> list[tuple[str, str, bytes]]:
+    return [("/odom", ros2_msgs.ODOMETRY, odom_payload(0)), (topic, type_name, payload)]
+
+
+def png(width: int, height: int) -> bytes:
+    """A 2x2 PNG whose header is rewritten to declare ``width`` x ``height`` (its CRC fixed)."""
+    import io
+    import zlib
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("RGB", (2, 2)).save(buffer, format="PNG")
+    data = bytearray(buffer.getvalue())
+    struct.pack_into(">II", data, 16, width, height)
+    struct.pack_into(">I", data, 29, zlib.crc32(bytes(data[12:29])))
+    return bytes(data)
+
+
+def jpeg(width: int, height: int) -> bytes:
+    """A 16x16 JPEG whose frame header is rewritten to declare ``width`` x ``height``."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("RGB", (16, 16)).save(buffer, format="JPEG")
+    data = bytearray(buffer.getvalue())
+    sof = data.index(b"\xff\xc0")
+    struct.pack_into(">HH", data, sof + 5, height, width)
+    return bytes(data)
+
+
+def compressed(image: bytes) -> bytes:
+    return ros2_msgs.encode_compressed_image("camera", 0, "png", image)
+
+
+def raw_image(height: int, width: int, data: bytes) -> bytes:
+    payload = bytearray(ros2_msgs.encode_image(__import__("opere_rl.io.stream", fromlist=["x"]).CameraFrame(0.0, np.zeros((2, 2, 3), np.uint8)), 0))
+    # header (stamp 8, frame "camera": 4 + 7, pad 1) -> height, width at byte 4 + 20
+    struct.pack_into("<II", payload, 24, height, width)
+    return bytes(payload[: len(payload) - 4 - 12]) + struct.pack("<I", len(data)) + data
+
+
+def laser(ranges: int, angle_increment: float = 0.01, data_floats: int | None = None) -> bytes:
+    scan = LaserScan(0.0, -1.0, angle_increment, 0.1, 10.0, np.ones(min(ranges, data_floats or ranges), np.float32))
+    payload = bytearray(ros2_msgs.encode_laser_scan(scan, 0))
+    struct.pack_into("<I", payload, 4 + 8 + 4 + 6 + 2 + 28, ranges)  # header (frame "laser"), 7 floats: the count
+    return bytes(payload)
+
+
+def cloud(points: int, *, point_step: int = 12, row_step: int | None = None, x_offset: int = 0, extra: int = 0) -> bytes:
+    from opere_rl.io.stream import PointCloud
+
+    payload = bytearray(ros2_msgs.encode_point_cloud(PointCloud(0.0, np.ones((points, 3), np.float32)), 0))
+    # header (stamp 8, frame "lidar": 4 + 6, pad 2) = 20, height/width 8, field count 4, field "x": 4+2+(pad 2) -> offset
+    struct.pack_into("<I", payload, 4 + 20 + 8 + 4 + 8, x_offset)
+    steps = len(payload) - 1 - 4 - 12 * points - 8
+    struct.pack_into("<II", payload, steps, point_step, 12 * points if row_step is None else row_step)
+    if extra:
+        payload = payload[:-1]
+        struct.pack_into("<I", payload, steps + 8, 12 * points + extra)
+        payload += bytes(extra) + b"\x01"
+    return bytes(payload)
+
+
+def odometry(x: float, qw: float = 1.0) -> bytes:
+    payload = bytearray(odom_payload(0))
+    offset = len(payload) - len(bytes(8 * (36 + 6 + 36))) - 56  # position x, ..., orientation w
+    struct.pack_into("<d", payload, offset, x)
+    struct.pack_into("<d", payload, offset + 48, qw)
+    return bytes(payload)
+
+
+def tf(*links: tuple[str, str, float]) -> bytes:
+    """A TFMessage of (parent, child, x) links, no rotation."""
+    payload = bytearray(struct.pack("<4sI", b"\x00\x01\x00\x00", len(links)))
+    for parent, child, x in links:
+        for text in (None, parent, child):
+            if text is None:
+                payload += struct.pack("<iI", 0, 0)
+                continue
+            payload += bytes(-(len(payload) - 4) % 4) + struct.pack("<I", len(text) + 1) + text.encode() + b"\0"
+        payload += bytes(-(len(payload) - 4) % 8) + struct.pack("<7d", x, 0, 0, 0, 0, 0, 1)
+    return bytes(payload)
+
+
+CAMERA = TopicMap(scan=None, odom="/odom", camera="/camera")
+CLOUD = TopicMap(scan="/points", odom="/odom")
+LASER = TopicMap(scan="/scan", odom="/odom")
+TF = TopicMap(scan=None, odom=None, tf="/tf", fixed_frame="map", base_frame="base_link")
+
+#: case -> (messages, topics, what the error says)
+PAYLOADS = {
+    "PNG declaring 40,000 x 40,000 pixels": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(40_000, 40_000))), CAMERA, "over the 64000000-pixel limit"),
+    "PNG declaring 10,000 x 10,000 pixels (Pillow only warns)": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(10_000, 10_000))), CAMERA, "image of 10000x10000 pixels, over the 64000000-pixel limit"),
+    "JPEG declaring 40,000 x 40,000 pixels": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(jpeg(40_000, 40_000))), CAMERA, "over the 64000000-pixel limit"),
+    "PNG declaring 3 x 3 with 2 x 2 of data": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(3, 3))), CAMERA, "undecodable compressed image"),
+    "raw image 4 x 4 rgb8 with 2 x 2 of data": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(4, 4, bytes(12))), CAMERA, "image data of 12 bytes is not 4 rows of step"),
+    "raw image with more data than rows x step": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(2, 2, bytes(13))), CAMERA, "image data of 13 bytes is not 2 rows"),
+    "raw image 0 x 0": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(0, 0, b"")), CAMERA, "image of 0x0 pixels is empty"),
+    "LaserScan declaring 10^8 ranges (5 present)": (with_pose("/scan", ros2_msgs.LASER_SCAN, laser(10**8, data_floats=5)), LASER, "a sequence of 100000000 elements runs past"),
+    "LaserScan of 1,100,000 ranges": (with_pose("/scan", ros2_msgs.LASER_SCAN, laser(1_100_000, angle_increment=1e-6)), LASER, "scan of 1100000 ranges, more than 1000000"),
+    "LaserScan with angle_increment = 0": (with_pose("/scan", ros2_msgs.LASER_SCAN, laser(360, angle_increment=0.0)), LASER, "has angle_increment 0"),
+    "LaserScan with angle_increment = NaN": (with_pose("/scan", ros2_msgs.LASER_SCAN, laser(360, angle_increment=math.nan)), LASER, "scan angles are not finite"),
+    "LaserScan spanning 36 turns": (with_pose("/scan", ros2_msgs.LASER_SCAN, laser(360, angle_increment=math.pi)), LASER, "spans more than one turn"),
+    "PointCloud2 point_step 16 for 12-byte points": (with_pose("/points", ros2_msgs.POINT_CLOUD2, cloud(10, point_step=16)), CLOUD, "cloud data of 120 bytes is not 1 rows of row_step 120"),
+    "PointCloud2 row_step shorter than width x point_step": (with_pose("/points", ros2_msgs.POINT_CLOUD2, cloud(10, row_step=60)), CLOUD, "is not 1 rows of row_step 60"),
+    "PointCloud2 field x past point_step": (with_pose("/points", ros2_msgs.POINT_CLOUD2, cloud(10, x_offset=10)), CLOUD, "do not fit point_step 12"),
+    "PointCloud2 with data past its rows": (with_pose("/points", ros2_msgs.POINT_CLOUD2, cloud(10, extra=5)), CLOUD, "cloud data of 125 bytes"),
+    "Odometry x = NaN": ([("/odom", ros2_msgs.ODOMETRY, odometry(math.nan))], TopicMap(scan=None, odom="/odom"), "odometry pose is not finite"),
+    "Odometry zero quaternion": ([("/odom", ros2_msgs.ODOMETRY, odometry(0.0, qw=0.0))], TopicMap(scan=None, odom="/odom"), "odometry pose has a zero quaternion"),
+    "TF translation = inf": ([("/tf", ros2_msgs.TF_MESSAGE, tf(("map", "base_link", math.inf)))], TF, "transform map -> base_link is not finite"),
+    "TF cycle map -> odom -> base_link -> map": ([("/tf", ros2_msgs.TF_MESSAGE, tf(("map", "odom", 0.0), ("odom", "base_link", 1.0))), ("/tf", ros2_msgs.TF_MESSAGE, tf(("base_link", "map", 2.0)))], TF, "TF frames form a cycle: map -> base_link -> odom -> map"),
+    "TF frame its own parent": ([("/tf", ros2_msgs.TF_MESSAGE, tf(("odom", "odom", 0.0)))], TF, "TF frames form a cycle: odom -> odom"),
+}
+
+
+@pytest.mark.parametrize("case", list(PAYLOADS))
+def test_hostile_payload_is_a_clear_error(tmp_path, case):
+    messages, topics, expected = PAYLOADS[case]
+    path = payload_file(tmp_path / "payload.mcap", messages)
+    with pytest.raises(OpereError, match=expected) as caught:
+        list(iter_sensor_stream(path, topics))
+    assert str(caught.value).startswith(str(path)) and "\n" not in str(caught.value)
+
+
+def test_the_payload_builders_make_valid_messages_when_left_alone(tmp_path):
+    """The patched builders start from valid payloads: untouched, each decodes."""
+    messages = [
+        ("/odom", ros2_msgs.ODOMETRY, odometry(1.5)),
+        ("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(2, 2))),
+        ("/scan", ros2_msgs.LASER_SCAN, laser(5)),
+        ("/tf", ros2_msgs.TF_MESSAGE, tf(("map", "odom", 1.0), ("odom", "base_link", 2.0))),
+    ]
+    read = list(iter_sensor_stream(payload_file(tmp_path / "ok.mcap", messages), TopicMap(scan="/scan", odom=None, camera="/camera", tf="/tf")))
+    assert [type(m).__name__ for m in read] == ["CameraFrame", "LaserScan", "Pose2D"]
+    assert read[0].image.shape == (2, 2, 3) and len(read[1].ranges) == 5 and read[2].x == 3.0
+    assert ros2_msgs.decode_odometry(odometry(1.5), 0.0)[1].x == 1.5
+    assert ros2_msgs.decode_image(raw_image(2, 2, bytes(range(12))), 0.0)[1].image.reshape(-1).tolist() == list(range(12))
+    assert ros2_msgs.decode_point_cloud(cloud(10), 0.0, (-5, 5))[1].points.shape == (10, 3)
+    assert ros2_msgs.decode_compressed_image(compressed(jpeg(16, 16)), 0.0)[1].image.shape == (16, 16, 3)
+
+
+# -- the CLI: one line, exit 2, nothing written ---------------------------------------
+
+CLI_CASES = {
+    "zstd bomb": (lambda p: bomb(p, "zstd"), []),
+    "lz4 bomb": (lambda p: bomb(p, "lz4"), []),
+    "chunk index pointing at itself": (index_points_at_itself, []),
+    "3 GiB schema record": (lambda p: sparse_record(p, 0x03, 3 << 30, in_summary=False), []),
+    "PNG declaring 40,000 x 40,000 pixels": (
+        lambda p: payload_file(p, PAYLOADS["PNG declaring 40,000 x 40,000 pixels"][0] + [("/scan", ros2_msgs.LASER_SCAN, laser(5))]),
+        ["--camera", "/camera"],
+    ),
+    "LaserScan with angle_increment = 0": (lambda p: payload_file(p, PAYLOADS["LaserScan with angle_increment = 0"][0]), []),
+    "TF cycle": (
+        lambda p: payload_file(p, PAYLOADS["TF cycle map -> odom -> base_link -> map"][0] + [("/scan", ros2_msgs.LASER_SCAN, laser(5))]),
+        ["--tf", "/tf", "--fixed-frame", "map"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CLI_CASES))
+def test_ingest_of_a_hostile_file_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
+    from opere_rl.cli import main
+
+    build, options = CLI_CASES[case]
+    log = build(tmp_path / "hostile.mcap")
+    out = tmp_path / "dataset"
+    assert main(["-q", "ingest", str(log), "--out", str(out), *options]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"opere-rl: error: {log}: "), lines
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hostile.mcap"]
