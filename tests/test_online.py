@@ -1,14 +1,18 @@
-"""OnlineTDAdapter: convergence on a 2-state MDP, skipping, reset, offline module untouched."""
+"""OnlineTDAdapter: convergence on a 2-state MDP, skipping, reset, offline module untouched; the divergence
+guard (huge rewards, self-loops, NaN/inf pixels) and its own thread count on the default module at 32 px."""
 
 from __future__ import annotations
+
+import copy
 
 import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
 
-from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, set_output_scale
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.online.guard import ValueBand
 
 GAMMA = 0.9
 A, B = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
@@ -168,3 +172,118 @@ def test_flat_parameters_give_the_per_tensor_update(max_grad_norm: float | None)
     flat.reset()
     assert all(torch.equal(a, b) for a, b in zip(flat.module.parameters(), offline.parameters()))
     assert all(p.untyped_storage().data_ptr() == storage for p in flat.module.parameters())
+
+
+# ---- divergence guard and threads: the real default module (DualEncoderValueNet, both images) at 32 px ----
+SHIFT, STD = 5.0, 2.0  # the training returns' mean and std the offline module's output scale holds
+BAND = (SHIFT - 10 * STD, SHIFT + 10 * STD)  # the default band: mean ± 10 std
+
+
+@pytest.fixture(scope="module")
+def default_offline() -> MinEnsembleValue:
+    torch.manual_seed(0)
+    value = MinEnsembleValue(lambda: DualEncoderValueNet(), num_members=2, seed=0).eval()
+    set_output_scale(value, SHIFT, STD)
+    return value
+
+
+def camera_transition(seed: int, reward: float = 0.5, *, same_state: bool = False, nan_in: str | None = None,
+                      bad: float = float("nan")) -> TensorDict:
+    """A 32 px transition with float pixels in [0, 1] (so they can be NaN/inf: ``bad`` in s or s' per ``nan_in``)."""
+    g = torch.Generator().manual_seed(seed)
+    image = lambda: torch.rand(3, 32, 32, generator=g)  # noqa: E731
+    s = {"pixels": image(), "map_image": image()}
+    s_next = dict(s) if same_state else {"pixels": image(), "map_image": image()}
+    if nan_in is not None:
+        target = s if nan_in == "s" else s_next
+        target["pixels"] = target["pixels"].clone()
+        target["pixels"][0, 3, 4] = bad
+    flag = torch.tensor([False])
+    return TensorDict(**s, next=TensorDict(**s_next, reward=torch.tensor([reward]), done=flag, terminated=flag))
+
+
+def huge_rewards(n: int) -> list[TensorDict]:
+    return [camera_transition(i, 0.5 if i < 3 else 1e6) for i in range(n)]
+
+
+def self_loops(n: int) -> list[TensorDict]:
+    """Adversarial: s' = s with a modest reward, γ = 1, never terminal: TD(0) pushes V(s) up without end."""
+    return [camera_transition(100 + i, 2.0, same_state=True) for i in range(n)]
+
+
+def test_value_band_from_returns_and_output_scale(default_offline: MinEnsembleValue) -> None:
+    assert ValueBand.from_returns(torch.tensor([0.0, 4.0, 10.0]), k=1.0) == ValueBand(-10.0, 20.0)
+    assert ValueBand.from_output_scale(default_offline) == ValueBand(*BAND)
+    assert ValueBand.from_output_scale(MinEnsembleValue(lambda: DualEncoderValueNet(hidden=8), num_members=1)) is None  # never set
+    assert OnlineTDAdapter(ensemble()).band is None  # no OutputScale: only finiteness is guarded
+    assert OnlineTDAdapter(default_offline, band=(0.0, 1.0)).band == ValueBand(0.0, 1.0)
+    band = ValueBand(-1.0, 3.0)
+    assert band.contains(torch.tensor([-1.0, 3.0])) and not band.contains(torch.tensor([3.5]))
+    assert not band.contains(torch.tensor([float("nan")]))
+    torch.testing.assert_close(band.clamp(torch.tensor([-5.0, 2.0, float("inf"), float("nan")])), torch.tensor([-1.0, 2.0, 3.0, 1.0]))
+
+
+@pytest.mark.parametrize("stream", [huge_rewards, self_loops], ids=["huge rewards", "self-loops"])
+def test_guard_keeps_adapted_values_in_the_band(default_offline: MinEnsembleValue, stream) -> None:
+    transitions = stream(14)
+    unguarded = OnlineTDAdapter(default_offline, lr=3e-3, band=(-float("inf"), float("inf")))
+    free = torch.stack([unguarded.step(t) for t in transitions])
+    assert free.max() > BAND[1]  # the control: this stream drives θ' out of the band
+    adapter = OnlineTDAdapter(default_offline, lr=3e-3)
+    assert adapter.band == ValueBand(*BAND)
+    served, first_rollback, weights = [], None, []  # weights: θ' before each of the last two steps
+    for i, t in enumerate(transitions):
+        weights = [*weights[-1:], {k: v.clone() for k, v in adapter.module.state_dict().items()}]
+        served.append(adapter.step(t))
+        if adapter.rollbacks and first_rollback is None:
+            first_rollback, good_weights = i, weights[0]
+        assert adapter.last_members.shape == (2,) and torch.isfinite(adapter.last_members).all()
+    served = torch.stack(served)
+    assert adapter.rollbacks >= 1 and adapter.skipped == 0
+    assert torch.isfinite(served).all() and served.min() >= BAND[0] and served.max() <= BAND[1]
+    torch.testing.assert_close(served[:first_rollback], free[:first_rollback])  # the same until the first rollback
+    # Rolled back to the weights that served the step before: a second module holding them predicts what was served.
+    replay = copy.deepcopy(default_offline)
+    replay.load_state_dict(good_weights)
+    with torch.no_grad():
+        expected = replay(transitions[first_rollback].reshape(1).copy())["state_value"].reshape(())
+    torch.testing.assert_close(served[first_rollback], expected, rtol=1e-5, atol=1e-5)
+    for t in transitions:  # θ' (guarded predict) in the band on every state of the stream
+        value = adapter.predict(t.reshape(1))
+        assert torch.isfinite(value).all() and BAND[0] <= float(value) <= BAND[1]
+    assert all(torch.isfinite(p).all() for p in adapter.module.parameters())
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_pixels_are_not_learnt_from_and_predictions_go_on(default_offline: MinEnsembleValue, bad: float) -> None:
+    """A stream with NaN/inf pixels in s' and in s: θ' ends exactly where the stream without them leaves it."""
+    good = [camera_transition(200 + i) for i in range(4)]
+    stream = [good[0], camera_transition(300, nan_in="next", bad=bad), good[1], camera_transition(301, nan_in="s", bad=bad),
+              good[2], good[3]]
+    adapter = OnlineTDAdapter(default_offline, lr=1e-3)
+    clean = OnlineTDAdapter(default_offline, lr=1e-3)
+    served = [adapter.step(t) for t in stream]
+    expected = [clean.step(t) for t in good]
+    assert all(torch.isfinite(v) and BAND[0] <= float(v) <= BAND[1] for v in served)
+    assert adapter.skipped == 2 and adapter.rollbacks == 0
+    assert torch.equal(served[3], served[2])  # a non-finite s: the last good prediction again
+    torch.testing.assert_close(torch.stack([served[i] for i in (0, 2, 4, 5)]), torch.stack(expected), rtol=0, atol=0)
+    for a, b in zip(adapter.module.state_dict().values(), clean.module.state_dict().values()):
+        assert torch.equal(a, b)
+    assert not torch.equal(adapter._flat, OnlineTDAdapter(default_offline)._flat)  # it did adapt on the good ones
+
+
+def test_step_runs_on_its_own_threads_and_restores_the_callers(default_offline: MinEnsembleValue) -> None:
+    seen = []
+    adapter = OnlineTDAdapter(default_offline, lr=1e-3)
+    adapter.module.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        adapter.step(camera_transition(0))
+        adapter.predict(camera_transition(1).reshape(1))
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+        OnlineTDAdapter(default_offline, threads=None).step(camera_transition(0))  # None: the caller's setting
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from contextlib import nullcontext
 from typing import Any
 
 import torch
@@ -14,6 +15,8 @@ from tqdm import tqdm
 from opere_rl.keys import NEXT
 from opere_rl.modules.value import eval_mode
 from opere_rl.objectives.value import TD0ValueLoss, _member_values
+from opere_rl.online.guard import DEFAULT_BAND_STDS, ValueBand, WeightSnapshot
+from opere_rl.training import torch_threads
 
 #: Adam options used unless ``optimizer_kwargs`` says otherwise: the single-tensor
 #: CPU default costs ~25 ms per step on a 2-member MobileNetV3 ensemble; the fused
@@ -77,18 +80,48 @@ class OnlineTDAdapter:
             (:func:`flatten_parameters`) that Adam updates in one go: the same
             update up to float rounding, ~5 ms less per step here. ``False``:
             Adam over each parameter tensor.
+        band: the values θ' may produce (a :class:`~opere_rl.online.guard.ValueBand`
+            or ``(low, high)``). ``None`` (default): the offline module's output
+            scale, the training returns' mean ± ``band_stds`` std
+            (:meth:`ValueBand.from_output_scale`; ``train_mc`` and
+            ``set_output_scale`` set it); where the module has no (or an
+            identity) :class:`~opere_rl.modules.OutputScale`, only finiteness
+            is guarded. ``ValueBand.from_returns(returns, k)`` gives k × the
+            returns' range.
+        band_stds: the default band's half-width in the returns' std.
+        threads: torch intra-op threads for :meth:`step` (the caller's setting
+            is restored after each step); ``None`` leaves them alone. One thread
+            is the fastest for one transition and the only robust choice on
+            cores other processes keep busy (``benchmarks/bench_value.py``,
+            "under load").
+
+    Divergence guard: each step checks the member values of s (and s' on the
+    fused path) of θ' against the band (all finite and inside). Weights that
+    pass are kept as the last good ones; weights that fail are rolled back to
+    the last good ones (Adam restarted), then to the offline ones if those
+    fail too, counted in ``rollbacks``, and the step's prediction is computed
+    again from the restored weights. Where even the offline weights leave the
+    band on this state, the prediction is clamped into it and the update
+    skipped. A transition with non-finite floating-point inputs (NaN or inf
+    pixels) is not learnt from; with a non-finite s the last good prediction
+    is served again.
 
     Speed (one transition, 2-member MobileNetV3 ensemble, 2-core CPU; see
     ``benchmarks/bench_value.py``): the fused pass, flat parameters and fused
     Adam make a step about 2x faster than the three-pass, per-tensor,
-    single-tensor-Adam path on the same thread count. Run it with ``torch.set_num_threads(1)``: batch-1 work does
-    not gain from a second thread, and with another process busy on the
-    machine libgomp's spin-waiting makes 2 threads many times slower
-    (``OMP_WAIT_POLICY=PASSIVE`` avoids that collapse).
+    single-tensor-Adam path on the same thread count. It runs on one thread
+    (``threads=1``): batch-1 work does not gain from a second thread, and
+    with other processes busy on the cores libgomp's spin-waiting makes 2
+    threads many times slower (``OMP_WAIT_POLICY=PASSIVE`` avoids that
+    collapse). The guard costs one copy of θ' per step (~2 ms here) and a
+    second forward pass only on a step that rolls back.
 
     Attributes:
         module: θ', the adapted copy.
-        skipped: updates skipped since the last :meth:`reset` (non-finite loss or gradient).
+        band: the guard's :class:`~opere_rl.online.guard.ValueBand`, or ``None`` (finiteness only).
+        skipped: updates skipped since the last :meth:`reset` (non-finite inputs, loss or
+            gradient, or values outside the band under the offline weights too).
+        rollbacks: times since the last :meth:`reset` θ' left the band and was rolled back.
         last_members: every member's prediction ``[E]`` from the last :meth:`step` (the spread behind its minimum).
     """
 
@@ -103,6 +136,10 @@ class OnlineTDAdapter:
         fused: bool | None = None,
         optimizer_kwargs: dict[str, Any] | None = None,
         flat_parameters: bool = True,
+        *,
+        band: ValueBand | tuple[float, float] | None = None,
+        band_stds: float = DEFAULT_BAND_STDS,
+        threads: int | None = 1,
     ):
         if fused and train_mode:
             raise ValueError("fused=True needs train_mode=False (BatchNorm in eval mode)")
@@ -119,6 +156,10 @@ class OnlineTDAdapter:
         self.fused = fusable if fused is None else fused
         self._params = [p for p in self.module.parameters() if p.requires_grad]
         self._flat, self._grads = flatten_parameters(self._params) if flat_parameters else (None, [])
+        self.band = ValueBand(*band) if isinstance(band, tuple) else band or ValueBand.from_output_scale(value_module, band_stds)
+        self.threads = threads
+        changing_buffers = [b for b in self.module.buffers() if b.is_floating_point()] if train_mode else []
+        self._good = WeightSnapshot([*self._optimised(), *changing_buffers])
         self.reset()
 
     def _loss_uses_module_parameters(self) -> bool:
@@ -129,15 +170,55 @@ class OnlineTDAdapter:
         return all(params.get(name, default=None) is p for name, p in self.module.named_parameters())
 
     def reset(self) -> None:
-        """θ' back to the offline weights, a fresh Adam optimiser, ``skipped`` to 0."""
-        self.module.load_state_dict(self._offline_state)  # copies into the flat parameter's views
-        self.optimizer = torch.optim.Adam(self._optimised(), lr=self.lr, **self.optimizer_kwargs)
+        """θ' back to the offline weights (also the last good ones), a fresh Adam optimiser, the counters to 0."""
+        self._restart(offline=True)
         self.skipped = 0
+        self.rollbacks = 0
         self.last_members: torch.Tensor | None = None
+        self._last_good_prediction: torch.Tensor | None = None
+        self._last_good_members: torch.Tensor | None = None
+
+    def _restart(self, offline: bool) -> None:
+        """θ' to the offline weights (``offline``) or the last good ones, with a fresh Adam optimiser."""
+        if offline:
+            self.module.load_state_dict(self._offline_state)  # copies into the flat parameter's views
+            self._good.save()
+        else:
+            self._good.restore()
+        self.optimizer = torch.optim.Adam(self._optimised(), lr=self.lr, **self.optimizer_kwargs)
+
+    def _in_band(self, values: torch.Tensor) -> bool:
+        return self.band.contains(values) if self.band is not None else bool(torch.isfinite(values).all())
+
+    def _guarded(self, compute: Callable[[], tuple[torch.Tensor, ...]], checked: int) -> tuple[tuple[torch.Tensor, ...], bool]:
+        """``compute()`` under θ' if its output ``checked`` (member values) is in the band, else under the
+        last good weights, else under the offline ones; with whether the weights used passed."""
+        out = compute()
+        if self._in_band(out[checked]):
+            self._good.save()
+            return out, True
+        self.rollbacks += 1
+        for offline in (False, True):
+            self._restart(offline)
+            out = compute()
+            if self._in_band(out[checked]):
+                return out, True
+        return out, False
+
+    def _finite_inputs(self, transition: TensorDictBase) -> tuple[bool, bool]:
+        """Whether the floating-point value inputs of s, and of s', are all finite."""
+        def finite(td: TensorDictBase) -> bool:
+            return all(bool(torch.isfinite(x).all()) for x in (td.get(k) for k in self.module.in_keys) if x.is_floating_point())
+
+        return finite(transition), finite(transition.get(NEXT))
 
     def predict(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The min-ensemble estimate ``[..., 1]`` of θ' for the state in ``tensordict`` (eval mode, no gradient)."""
-        return self._predict(tensordict)[0]
+        """The min-ensemble estimate ``[..., 1]`` of θ' for the states in ``tensordict`` (eval mode, no
+        gradient), guarded as :meth:`step` is (θ' may be rolled back; values outside the band even under
+        the offline weights are clamped into it)."""
+        with torch_threads(self.threads) if self.threads else nullcontext():
+            (value, _), good = self._guarded(lambda: self._predict(tensordict), checked=1)
+        return value if good or self.band is None else self.band.clamp(value)
 
     def _predict(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """The estimate ``[..., 1]`` and the member values ``[..., E, 1]``."""
@@ -207,23 +288,57 @@ class OnlineTDAdapter:
 
         ``transition`` holds one step (batch ``[]`` or ``[1]``) with the value
         inputs, ``("next", <inputs>)``, ``("next", "reward")`` and the end flags.
-        Returns the prediction, a scalar tensor.
+        Returns the prediction, a scalar tensor (guarded: see the class).
         """
         if transition.numel() != 1:
             raise ValueError(f"step takes one transition, got batch size {tuple(transition.batch_size)}")
-        transition = transition.reshape(1)
-        if not self.fused or self.updates_per_step < 1:
-            prediction, members = self._predict(transition)
-            self.last_members = members.reshape(-1)
-            for _ in range(self.updates_per_step):
-                self._update(transition)
-            return prediction.reshape(())
-        members, prediction = self._pair_values(transition)  # θ' before the update: the prediction
+        with torch_threads(self.threads) if self.threads else nullcontext():
+            return self._step(transition.reshape(1))
+
+    def _step(self, transition: TensorDictBase) -> torch.Tensor:
+        finite_s, finite_next = self._finite_inputs(transition)
+        if not finite_s:
+            self.skipped += self.updates_per_step
+            self.last_members = self._last_good_members
+            return self._fallback_prediction()
+        if not self.fused or self.updates_per_step < 1 or not finite_next:
+            (prediction, members), good = self._guarded(lambda: self._predict(transition), checked=1)
+            self.last_members = members.detach().reshape(-1)
+            if good and finite_next:
+                for _ in range(self.updates_per_step):
+                    self._update(transition)
+            else:
+                self.skipped += self.updates_per_step
+            return self._served(prediction, good)
+        # θ' before the update: the prediction, and V(s') for the target
+        (members, prediction), good = self._guarded(lambda: self._pair_values(transition), checked=0)
         self.last_members = members[0, :, 0].detach()
-        self._update(transition, members)
-        for _ in range(self.updates_per_step - 1):
-            self._update(transition)
-        return prediction.reshape(())
+        if good:
+            self._update(transition, members)
+            for _ in range(self.updates_per_step - 1):
+                self._update(transition)
+        else:
+            self.skipped += self.updates_per_step
+        return self._served(prediction, good)
+
+    def _served(self, prediction: torch.Tensor, good: bool) -> torch.Tensor:
+        """The scalar prediction to return: as computed where the weights passed the guard, else clamped
+        into the band (``last_members`` too)."""
+        prediction = prediction.detach().reshape(())
+        if good:
+            self._last_good_prediction, self._last_good_members = prediction, self.last_members
+            return prediction
+        if self.band is None:
+            self.last_members = self._last_good_members
+            return self._fallback_prediction()
+        self.last_members = self.band.clamp(self.last_members)
+        return self.band.clamp(prediction)
+
+    def _fallback_prediction(self) -> torch.Tensor:
+        """The last good prediction since :meth:`reset`, else the band's middle, else NaN."""
+        if self._last_good_prediction is not None:
+            return self._last_good_prediction
+        return torch.tensor((self.band.low + self.band.high) / 2 if self.band is not None else float("nan"), dtype=torch.float32)
 
     def run(self, stream: Iterable[TensorDictBase], progress: bool = True) -> torch.Tensor:
         """:meth:`step` over a TensorDict ``[T]`` (row by row) or any iterator of transitions: predictions ``[T]``."""
