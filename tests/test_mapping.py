@@ -299,8 +299,9 @@ def test_mapper_observation_keys_coverage_and_objects():
 def test_pointcloud_to_scan_keeps_the_nearest_point_per_azimuth_bin():
     points = np.array([[2.0, 0.0, 0.3], [1.0, 0.0, 0.0], [0.0, 3.0, 0.5], [0.05, 0.0, 0.0]], dtype=np.float32)
     result = pointcloud_to_scan(PointCloud(1.0, points), beams=4, range_min=0.1, range_max=30.0)
-    # Bins of 90° from -180°: [-180,-90), [-90,0), [0,90), [90,180). 0° lands in bin 2, 90° in bin 3.
-    assert result.ranges.tolist() == [np.inf, np.inf, 1.0, 3.0]
+    # Bins of 90° from -180°: [-180,-90), [-90,0), [0,90), [90,180). 0° lands in bin 2, 90° in bin 3;
+    # bins 0 and 1 hold no point: no beam there (NaN), not "no return" (+inf).
+    np.testing.assert_array_equal(result.ranges, np.array([np.nan, np.nan, 1.0, 3.0], np.float32))
     assert result.angles.tolist() == pytest.approx([-3 * np.pi / 4, -np.pi / 4, np.pi / 4, 3 * np.pi / 4])
 
 

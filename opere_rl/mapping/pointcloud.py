@@ -11,17 +11,31 @@ def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float 
     """Bin a cloud's points (already cut to a height band) by azimuth; each
     beam reads its nearest point's horizontal range.
 
-    Beams cover [-π, π) in ``beams`` equal steps; a beam with no point inside
-    [range_min, range_max] reads +inf (no return, REP 117).
+    Beams cover [-π, π) in ``beams`` equal steps. A beam whose points all lie
+    beyond ``range_max`` (or closer than ``range_min``, at least one beyond)
+    reads +inf (no return within range, REP 117), one whose points all lie
+    closer than ``range_min`` reads -inf, and a beam with
+    no point at all reads NaN: no beam was there (a sensor with fewer columns
+    than ``beams`` leaves bins empty, and a cloud carries no point for a ray
+    without a return), so the map learns nothing along it.
     """
     points = np.asarray(cloud.points, dtype=np.float64).reshape(-1, 3)
     distance = np.hypot(points[:, 0], points[:, 1])
-    usable = np.isfinite(distance) & (distance >= range_min) & (distance <= range_max)
-    azimuth = np.arctan2(points[usable, 1], points[usable, 0])
+    finite = np.isfinite(distance)
+    azimuth = np.arctan2(points[finite, 1], points[finite, 0])
+    distance = distance[finite]
     increment = 2 * np.pi / beams
     beam = np.clip(np.floor((azimuth + np.pi) / increment).astype(np.int64), 0, beams - 1)
-    ranges = np.full(beams, np.inf)
-    np.minimum.at(ranges, beam, distance[usable])
+    counts = np.bincount(beam, minlength=beams)
+    beyond = np.bincount(beam, weights=distance > range_max, minlength=beams) > 0
+    usable = (distance >= range_min) & (distance <= range_max)
+    nearest = np.full(beams, np.inf)
+    np.minimum.at(nearest, beam[usable], distance[usable])
+    ranges = np.full(beams, np.nan)
+    ranges[counts > 0] = -np.inf  # every point closer than range_min, unless ...
+    ranges[beyond] = np.inf  # ... one lies beyond range_max, unless ...
+    hit = np.isfinite(nearest)
+    ranges[hit] = nearest[hit]  # ... one lies in range: the nearest
     return LaserScan(
         stamp=cloud.stamp,
         angle_min=-np.pi + increment / 2,
