@@ -20,8 +20,10 @@ Measures, in one run:
   libgomp's spin-waiting makes 2 threads many times slower than 1
   (``OMP_WAIT_POLICY=PASSIVE``, set before Python starts, avoids the collapse).
 - fast paths at 64 px, each against its baseline in the same run: channels_last
-  for a training step and an online step; prediction (batch 1 and 64) under
-  ``no_grad``, ``inference_mode`` and bf16 autocast.
+  weights for a training step and an online step (the library runs contiguous:
+  channels_last breaks under ``torch.vmap``, so this row shows what is given
+  up); prediction (batch 1 and 64) under ``no_grad``, ``inference_mode`` and
+  bf16 autocast.
 - with ``--compile``: the optimised step with ``torch.compile``'d members
   (inductor, cold cache; the compile time, with the first two steps, is
   reported apart: minutes on 2 cores, for a ~10% faster step).

@@ -149,7 +149,7 @@ def test_vmap_with_mobilenet() -> None:
     vmap = MinEnsembleValue(net, in_keys=("map_image",), vectorize="vmap", seed=1)
     td = TensorDict(map_image=images((2,)), batch_size=[2])
     outs = [m(td.clone())["state_value_members"] for m in (loop, vmap)]
-    torch.testing.assert_close(outs[0], outs[1])
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-3, atol=1e-4)  # batched and per-member convolutions round apart
     for a, b in zip(loop.buffers(), vmap.buffers()):
         torch.testing.assert_close(a, b)
 

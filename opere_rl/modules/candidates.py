@@ -43,7 +43,6 @@ class CandidateScoreNet(nn.Module):
         hidden: width of the MLP's two hidden layers.
         inputs: names of the image inputs.
         candidate_features: F.
-        channels_last: run the encoders in channels-last memory format.
     """
 
     def __init__(
@@ -53,12 +52,10 @@ class CandidateScoreNet(nn.Module):
         hidden: int = 256,
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
         candidate_features: int = NUM_CANDIDATE_FEATURES,
-        *,
-        channels_last: bool = True,
     ):
         super().__init__()
         self.inputs = tuple(inputs)
-        self.encoders = nn.ModuleList(build_encoder(encoder, pretrained, channels_last=channels_last) for _ in self.inputs)
+        self.encoders = nn.ModuleList(build_encoder(encoder, pretrained) for _ in self.inputs)
         state_features = sum(e.out_features for e in self.encoders)
         self.head = nn.Sequential(
             nn.Linear(state_features + candidate_features, hidden),

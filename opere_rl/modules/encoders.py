@@ -52,25 +52,21 @@ class MobileNetV3SmallEncoder(nn.Module):
     """MobileNetV3-Small features + global average pooling: ``[..., 3, H, W]`` -> ``[..., 576]``.
 
     Its state dict keys (``features.*``) are those of torchvision's whole model,
-    so a torchvision checkpoint loads into it directly. ``channels_last`` runs
-    the convolutions in that memory format (about 2x faster training at batch
-    32 on CPU here).
+    so a torchvision checkpoint loads into it directly. Convolutions run in
+    the default (contiguous) memory format: ``channels_last`` measured no
+    faster on CPU (``benchmarks/bench_value.py``) and cannot run under
+    ``torch.vmap``, which TorchRL's value estimators apply to the value network.
     """
 
     out_features = ENCODER_FEATURES["mobilenet_v3_small"]
 
-    def __init__(self, channels_last: bool = True):
+    def __init__(self):
         super().__init__()
         self.features = torchvision.models.mobilenet_v3_small(weights=None).features
-        self.channels_last = channels_last
-        if channels_last:
-            self.to(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         batch_shape = images.shape[:-3]
         x = to_normalised_float(images.reshape(-1, *images.shape[-3:]))
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
         x = self.features(x).mean(dim=(-2, -1))  # global average pooling
         return x.reshape(*batch_shape, self.out_features)
 
@@ -103,13 +99,11 @@ class MobileNetV3SmallEncoder(nn.Module):
             raise OpereError(f"weights do not match MobileNetV3-Small: {error}", path) from error
 
 
-def build_encoder(
-    name: str = "mobilenet_v3_small", pretrained: Pretrained = False, *, channels_last: bool = True
-) -> nn.Module:
+def build_encoder(name: str = "mobilenet_v3_small", pretrained: Pretrained = False) -> nn.Module:
     """A fresh image encoder by name (only ``"mobilenet_v3_small"``), optionally with local pretrained weights."""
     if name != "mobilenet_v3_small":
         raise OpereError(f"unknown encoder {name!r}; known: {sorted(ENCODER_FEATURES)}")
-    encoder = MobileNetV3SmallEncoder(channels_last=channels_last)
+    encoder = MobileNetV3SmallEncoder()
     if pretrained:
         encoder.load_weights(pretrained)
     return encoder

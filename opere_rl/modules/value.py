@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, is_batchedtensor
 from torch import nn
 
 from opere_rl.errors import OpereError
@@ -34,6 +34,26 @@ def eval_mode(module: nn.Module) -> Iterator[nn.Module]:
     finally:
         for m, training in modes:
             m.training = training
+
+
+BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)
+
+
+@contextmanager
+def batch_statistics_only(module: nn.Module) -> Iterator[nn.Module]:
+    """Train-mode BatchNorm layers of ``module`` normalise with batch statistics without updating their running ones.
+
+    What ``torch.vmap`` allows: it cannot write a batched update into an
+    unbatched running-statistics buffer.
+    """
+    layers = [m for m in module.modules() if isinstance(m, BATCH_NORMS) and m.training and m.track_running_stats]
+    for m in layers:
+        m.track_running_stats = False
+    try:
+        yield module
+    finally:
+        for m in layers:
+            m.track_running_stats = True
 
 
 def _init_like_torchvision(module: nn.Module) -> None:
@@ -64,7 +84,6 @@ class DualEncoderValueNet(nn.Module):
             file; loaded into every encoder.
         hidden: width of the MLP's hidden layer.
         inputs: names of the image inputs (a subset such as ``("map_image",)`` works).
-        channels_last: run the encoders in channels-last memory format (faster on CPU).
     """
 
     def __init__(
@@ -73,8 +92,6 @@ class DualEncoderValueNet(nn.Module):
         pretrained: Pretrained = False,
         hidden: int = 256,
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
-        *,
-        channels_last: bool = True,
     ):
         super().__init__()
         if not inputs:
@@ -82,7 +99,7 @@ class DualEncoderValueNet(nn.Module):
         self.inputs = tuple(inputs)
         self.pretrained = pretrained
         self.encoders = nn.ModuleList(
-            build_encoder(encoder, pretrained, channels_last=channels_last) for _ in self.inputs
+            build_encoder(encoder, pretrained) for _ in self.inputs
         )
         features = sum(e.out_features for e in self.encoders)
         self.head = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
@@ -179,10 +196,29 @@ class MinEnsembleValue(TensorDictModuleBase):
         seed: base seed for re-initialising copies of a module; drawn from
             torch's RNG when ``None``.
 
-    TorchRL's value estimators (e.g. ``TD0Estimator``) call the value network
-    under ``torch.vmap`` over (s, s'); BatchNorm members must then be in eval
-    mode (as a target network should be) or the estimator built with
-    ``deactivate_vmap=True``.
+    TorchRL's value estimators (``TD0Estimator``, ``GAE``, ...) call the value
+    network under ``torch.vmap`` over (s, s'). There, members in train mode
+    normalise with batch statistics as usual but leave their BatchNorm running
+    statistics unchanged (vmap cannot write them); outputs are those of the
+    estimator's ``deactivate_vmap=True`` path, which does update them.
+    ``select_out_keys("state_value")`` keeps only the estimate.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives.value import TD0Estimator
+        >>> from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue
+        >>> value = MinEnsembleValue(lambda: DualEncoderValueNet(), num_members=2).eval()
+        >>> images = lambda: torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+        >>> td = TensorDict(pixels=images(), map_image=images(), batch_size=[4])
+        >>> value(td)["state_value"].shape, td["state_value_members"].shape
+        (torch.Size([4, 1]), torch.Size([4, 2, 1]))
+        >>> td["next"] = TensorDict(
+        ...     pixels=images(), map_image=images(), reward=torch.ones(4, 1),
+        ...     done=torch.zeros(4, 1, dtype=torch.bool), terminated=torch.zeros(4, 1, dtype=torch.bool),
+        ...     batch_size=[4])
+        >>> TD0Estimator(gamma=0.9, value_network=value)(td)["advantage"].shape
+        torch.Size([4, 1])
     """
 
     def __init__(
@@ -202,6 +238,7 @@ class MinEnsembleValue(TensorDictModuleBase):
         self.members = nn.ModuleList(self._build_members(member, num_members, seed))
         self.in_keys = list(in_keys)
         self.out_keys = [out_key, _suffixed(out_key, "_members"), _suffixed(out_key, "_std")]
+        self._written_keys = tuple(self.out_keys)  # out_keys shrinks under select_out_keys
         self.vectorize = vectorize
         # Stateless structure for the vmap path: not registered (no params of its own).
         self.__dict__["_template"] = copy.deepcopy(self.members[0]).to("meta")
@@ -225,10 +262,12 @@ class MinEnsembleValue(TensorDictModuleBase):
     def num_members(self) -> int:
         return len(self.members)
 
-    def _member_values_vmap(self, inputs: list[torch.Tensor]) -> torch.Tensor:
+    def _member_values_vmap(self, inputs: list[torch.Tensor], under_vmap: bool) -> torch.Tensor:
         members, template = self.members, self._template
         for t, m in zip(template.modules(), members[0].modules()):
             t.training = m.training
+            if isinstance(m, BATCH_NORMS):
+                t.track_running_stats = m.track_running_stats
         # A differentiable stack: gradients reach each member's own parameters.
         state = torch.stack([TensorDict.from_module(m) for m in members])
 
@@ -237,7 +276,7 @@ class MinEnsembleValue(TensorDictModuleBase):
                 return template(*x)
 
         values = torch.vmap(call, (0,) + (None,) * len(inputs), randomness="different")(state, *inputs)
-        if any(m.training for m in members[0].modules()):
+        if not under_vmap and any(m.training for m in members[0].modules()):
             with torch.no_grad():  # BatchNorm updated the stacked running stats in place
                 for i, m in enumerate(members):
                     for name, buffer in m.named_buffers():
@@ -247,14 +286,16 @@ class MinEnsembleValue(TensorDictModuleBase):
     def member_values(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Every member's value of the state in ``tensordict``: ``[..., E, 1]`` (nothing written)."""
         inputs = [tensordict.get(k) for k in self.in_keys]
-        if self.vectorize == "vmap":
-            return self._member_values_vmap(inputs)
-        return torch.stack([m(*inputs) for m in self.members], dim=-2)
+        under_vmap = any(is_batchedtensor(x) for x in inputs)
+        with batch_statistics_only(self.members) if under_vmap else nullcontext():
+            if self.vectorize == "vmap":
+                return self._member_values_vmap(inputs, under_vmap)
+            return torch.stack([m(*inputs) for m in self.members], dim=-2)
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         values = self.member_values(tensordict)
-        key, members_key, std_key = self.out_keys
+        key, members_key, std_key = self._written_keys
         tensordict.set(members_key, values)
         tensordict.set(key, values.min(dim=-2).values)
         tensordict.set(std_key, values.std(dim=-2, correction=0))
