@@ -12,6 +12,7 @@ import io
 import json
 import os
 import zlib
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,8 +79,9 @@ def save_atomic(obj: Any, path: Path) -> None:
     :func:`load` reads back with ``torch.load(weights_only=True)`` (no code runs):
     ``None``, ``bool``, ``int``, ``float``, ``str``, ``torch.Tensor`` (dense,
     any dtype), numpy arrays and scalars of bool, int, uint8 or float dtypes
-    (stored as tensors, tagged, and read back as numpy), and ``dict`` (keys
-    ``str``/``int``), ``list`` and ``tuple`` of these. Anything else (a
+    (stored as tensors, tagged, and read back as numpy), and ``dict`` or
+    ``OrderedDict`` (keys ``str``/``int``; a ``state_dict()`` is one),
+    ``list`` and ``tuple`` of these. Anything else (a
     TensorDict, a dataclass, a module) is a ``TypeError`` naming its place in
     the tree: save its tensors or its ``state_dict()`` instead.
 
@@ -137,14 +139,16 @@ def _encode(obj: Any, where: str) -> Any:
         return {NUMPY_TAG: torch.from_numpy(array.copy(order="C")), "scalar": isinstance(obj, np.generic)}
     if type(obj) in (list, tuple):
         return type(obj)(_encode(v, f"{where}[{i}]") for i, v in enumerate(obj))
-    if type(obj) is dict:
+    if type(obj) in (dict, OrderedDict):
         if NUMPY_TAG in obj:
             raise TypeError(f"{where}: the key {NUMPY_TAG!r} is reserved")
-        out = {}
+        out = type(obj)()
         for k, v in obj.items():
             if type(k) not in (str, int):
                 raise TypeError(f"{where}: dict key {k!r} is not a str or an int")
             out[k] = _encode(v, f"{where}[{k!r}]")
+        if hasattr(obj, "_metadata"):  # a state_dict's module versions (plain str/int dicts)
+            out._metadata = obj._metadata
         return out
     raise TypeError(f"{where}: {type(obj).__module__}.{type(obj).__qualname__} cannot be saved as a stage output")
 
@@ -155,7 +159,10 @@ def _decode(obj: Any) -> Any:
         if NUMPY_TAG in obj:
             array = obj[NUMPY_TAG].numpy()
             return array[()] if obj["scalar"] else array
-        return {k: _decode(v) for k, v in obj.items()}
+        out = type(obj)((k, _decode(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):
+            out._metadata = obj._metadata
+        return out
     if isinstance(obj, (list, tuple)):
         return type(obj)(_decode(v) for v in obj)
     return obj

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pickle
 import subprocess
+from collections import OrderedDict
 import sys
 import textwrap
 from pathlib import Path
@@ -18,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import opere_mc_td_utils as U  # noqa: E402
 
 from opere_rl.errors import OpereError  # noqa: E402
+from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,6 +57,19 @@ def test_round_trip_of_every_allowed_type(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["stage.pt"]  # no temporary file left
     U.save_atomic({"a": [1, 2.5]}, tmp_path / "stage.json")
     assert U.load(tmp_path / "stage.json") == {"a": [1, 2.5]}
+
+
+def test_a_state_dict_round_trips_and_loads_into_the_module(tmp_path: Path) -> None:
+    """A checkpoint (the default value module's ``state_dict()``, an OrderedDict with module versions)."""
+    torch.manual_seed(0)
+    module = MinEnsembleValue(lambda: DualEncoderValueNet(hidden=8), num_members=2)
+    U.save_atomic(module.state_dict(), tmp_path / "ours.pt")
+    state = U.load(tmp_path / "ours.pt")
+    assert type(state) is OrderedDict and state._metadata == module.state_dict()._metadata
+    torch.manual_seed(1)
+    other = MinEnsembleValue(lambda: DualEncoderValueNet(hidden=8), num_members=2)
+    other.load_state_dict(state)
+    assert all(torch.equal(a, b) for a, b in zip(other.state_dict().values(), module.state_dict().values()))
 
 
 @pytest.mark.parametrize("bad", [TensorDict({"a": torch.zeros(2)}, batch_size=[2]), {"m": torch.nn.Linear(2, 2)},
