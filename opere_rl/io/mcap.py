@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import io
 
+import dataclasses
 import functools
 import heapq
 import itertools
@@ -78,6 +79,8 @@ class TopicMap:
     tree: the transform ``fixed_frame`` -> ``base_frame`` composed from the
     latest transform of each frame (``tf_static`` joins in where the file has
     it), reduced to (x, y, yaw) and yielded at each TF message that moves it.
+    A scan or cloud in another frame linked to ``base_frame`` by TF (e.g.
+    ``base_link -> laser`` on ``tf_static``) carries that link as its ``mount``.
     ``decision`` and ``detections`` are the JSON channels of the writer.
     """
 
@@ -944,18 +947,28 @@ class _TfTree:
             raise ValueError(f"TF frames form a cycle: {' -> '.join([*frames, child])}")
         self.edges[child] = (parent, transform)
 
-    def chain(self) -> list[str] | None:
-        """The frames from ``base`` up to (not including) ``fixed``; None while a link is missing."""
-        frames, frame = [], self.base
-        while frame != self.fixed:
+    def chain(self, frame: str | None = None, root: str | None = None) -> list[str] | None:
+        """The frames from ``frame`` (default ``base``) up to (not including) ``root`` (default ``fixed``);
+        None while a link is missing."""
+        frame, root = frame or self.base, root or self.fixed
+        frames = []
+        while frame != root:
             if frame not in self.edges or frame in frames:
                 return None
             frames.append(frame)
             frame = self.edges[frame][0]
         return frames
 
+    def mount(self, frame: str) -> tuple[float, float, float]:
+        """(x, y, yaw) of ``frame`` in ``base`` (a sensor's mount); zeros where TF does not link them."""
+        frames = self.chain(frame, self.base) if frame != self.base else None
+        if not frames:
+            return (0.0, 0.0, 0.0)
+        x, y, _, qx, qy, qz, qw = self.pose(frames)
+        return (x, y, ros2_msgs.yaw_of(qx, qy, qz, qw))
+
     def pose(self, frames: list[str]) -> tuple[float, ...]:
-        """The transform fixed -> base along ``frames`` (from :meth:`chain`)."""
+        """The transform root -> frame along ``frames`` (from :meth:`chain`)."""
         transform = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
         for frame in reversed(frames):
             transform = _compose(transform, self.edges[frame][1])
@@ -970,6 +983,7 @@ class _StreamDecoder:
         self._decoders: dict[int, Callable[[bytes, float], SensorMessage | None]] = {}
         self._last_ns: dict[str, int] = {}
         self._tf = _TfTree(topics.fixed_frame, topics.base_frame)
+        self._mounts = topics.tf is not None  # scans in another frame get their mount from TF
 
     def check_type(self, channel: Channel, schema: Schema | None) -> None:
         """OpereError unless ``channel`` carries a type its role reads."""
@@ -1020,6 +1034,8 @@ class _StreamDecoder:
         def decode(payload: bytes, stamp: float) -> SensorMessage:
             header_ns, message = codec(payload, stamp)
             self._check_order(topic, header_ns)
+            if self._mounts and isinstance(message, (LaserScan, PointCloud)) and message.frame_id != self._tf.base:
+                message = dataclasses.replace(message, mount=self._tf.mount(message.frame_id))
             return message
 
         return decode

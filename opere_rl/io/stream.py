@@ -27,6 +27,10 @@ class LaserScan:
     not hits. The angle and range limits are held at float32 precision, as the
     ROS message stores them, so a scan means the same before and after an
     MCAP round trip.
+
+    ``mount``: the sensor's pose (x, y, yaw) in the robot's base frame (from
+    TF ``base_link -> laser`` where the log has it; the MCAP writer does not
+    store it); maps are built from the robot's pose composed with it.
     """
 
     stamp: float
@@ -36,6 +40,7 @@ class LaserScan:
     range_max: float
     ranges: np.ndarray
     frame_id: str = "laser"
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         for name in ("angle_min", "angle_increment", "range_min", "range_max"):
@@ -51,11 +56,13 @@ class LaserScan:
 @dataclass(frozen=True)
 class PointCloud:
     """A 3D LiDAR sweep (from ``sensor_msgs/msg/PointCloud2``): points float32 [N, 3]
-    in the sensor frame, which is taken as the robot's base frame."""
+    in the sensor frame, whose pose (x, y, yaw) in the robot's base frame is
+    ``mount`` (as :class:`LaserScan`'s)."""
 
     stamp: float
     points: np.ndarray
     frame_id: str = "lidar"
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,15 @@ class Pose2D:
     def as_array(self) -> np.ndarray:
         """float32 [3]: x, y, yaw."""
         return np.array([self.x, self.y, self.yaw], dtype=np.float32)
+
+    def then(self, mount: tuple[float, float, float], child_frame_id: str) -> Pose2D:
+        """The pose of a frame mounted at ``mount`` (x, y, yaw in this pose's child frame)."""
+        x, y, yaw = mount
+        if x == y == yaw == 0.0:
+            return self
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        heading = float(np.arctan2(np.sin(self.yaw + yaw), np.cos(self.yaw + yaw)))
+        return Pose2D(self.stamp, self.x + c * x - s * y, self.y + s * x + c * y, heading, self.frame_id, child_frame_id)
 
 
 @dataclass(frozen=True)

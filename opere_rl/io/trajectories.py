@@ -48,6 +48,7 @@ from opere_rl.io.stream import (
     SensorMessage,
     reorder_by_stamp,
 )
+from opere_rl.mapping.frontiers import ViewpointFilter
 from opere_rl.mapping.pointcloud import pointcloud_to_scan
 from opere_rl.mapping.state import ExplorationMapper, MappingOptions
 from opere_rl.rewards import RewardWeights, coverage_reward
@@ -147,7 +148,8 @@ class SensorState:
 
     def feed(self, message: SensorMessage) -> None:
         """Fold one message in: poses and frames are remembered, scans (and clouds,
-        reduced to scans) update the map at the latest pose, detections count objects."""
+        reduced to scans) update the map at the latest pose composed with the
+        sensor's mount, detections count objects."""
         if isinstance(message, Pose2D):
             self.pose = message
             self.last["pose"] = message.stamp
@@ -159,7 +161,7 @@ class SensorState:
             if self.pose is None:
                 self.scans_without_pose += 1
             else:
-                self.mapper.observe_scan(scan, self.pose)
+                self.mapper.observe_scan(scan, self.pose.then(scan.mount, scan.frame_id))
         elif isinstance(message, CameraFrame):
             self.frame = message
             self.last["camera"] = message.stamp
@@ -170,11 +172,11 @@ class SensorState:
         """A fresh map (a new episode); the latest pose and frame are kept."""
         self.mapper = ExplorationMapper(self.options.mapping)
 
-    def observation(self, *, camera: bool, decision: Decision | None = None) -> dict[str, np.ndarray]:
+    def observation(self, *, camera: bool, decision: Decision | None = None, keep: ViewpointFilter | None = None) -> dict[str, np.ndarray]:
         """The state at the latest pose: the mapper's keys, ``pixels`` (with
         ``camera``), and the candidates of ``decision`` where one is given
-        (else the mapper's)."""
-        observation = self.mapper.observation(self.pose, candidates=decision is None)
+        (else the mapper's, none of them ruled out by ``keep``)."""
+        observation = self.mapper.observation(self.pose, candidates=decision is None, keep=keep)
         if camera:
             observation[keys.PIXELS] = square_image(self.frame.image, self.options.camera_size)
         if decision is not None:

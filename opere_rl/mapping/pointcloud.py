@@ -44,4 +44,5 @@ def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float 
         range_max=range_max,
         ranges=ranges.astype(np.float32),
         frame_id=cloud.frame_id,
+        mount=cloud.mount,
     )
