@@ -12,8 +12,9 @@ Data is a flat TensorDict [N] in TorchRL's offline layout (the key contract,
 :mod:`opere_rl.keys`): the steps of one episode contiguous and in time order.
 An episode starts where ``episode`` changes or ``step`` does not increase, so
 episodes of several logs that reuse the same ids stay apart. Both predictors
-are exact and deterministic (float64 numpy, no sampling); ``predict`` returns
-float64 [N].
+are exact and deterministic (float64, no sampling); ``predict`` returns
+float64 [N]. The regression's linear algebra runs in torch, under torch's
+thread setting (numpy's BLAS threads fight over a loaded CPU).
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ class TimeOnlyPredictor:
         return torch.from_numpy(padded[np.minimum(steps, self.means.shape[0])])
 
 
-def ridge(features: np.ndarray, target: np.ndarray, alpha: float) -> tuple[np.ndarray, float]:
+def ridge(features: torch.Tensor, target: torch.Tensor, alpha: float) -> tuple[torch.Tensor, float]:
     """Ridge regression with an unpenalised intercept: argmin ||y − b − Xw||² + α||w||².
 
     Args:
@@ -165,39 +166,48 @@ def ridge(features: np.ndarray, target: np.ndarray, alpha: float) -> tuple[np.nd
         w float64 [P] and the intercept b. With the training means X̄, ȳ
         removed, w solves (XᶜᵀXᶜ + αI) w = Xᶜᵀyᶜ and b = ȳ − X̄w.
     """
-    mean_x, mean_y = features.mean(axis=0), target.mean()
+    return ridge_path(features, target, (alpha,))[0]
+
+
+def ridge_path(features: torch.Tensor, target: torch.Tensor, alphas: Sequence[float]) -> list[tuple[torch.Tensor, float]]:
+    """:func:`ridge` at each strength of ``alphas``, sharing one Gram matrix."""
+    mean_x, mean_y = features.mean(dim=0), target.mean()
     centred = features - mean_x
-    gram = centred.T @ centred + alpha * np.eye(features.shape[1])
-    weights = np.linalg.lstsq(gram, centred.T @ (target - mean_y), rcond=None)[0]
-    return weights, float(mean_y - mean_x @ weights)
+    gram, moment = centred.T @ centred, centred.T @ (target - mean_y)
+    identity = torch.eye(features.shape[1], dtype=features.dtype)
+    solutions = []
+    for alpha in alphas:
+        weights = torch.linalg.lstsq(gram + alpha * identity, moment[:, None], driver="gelsd").solution[:, 0]
+        solutions.append((weights, float(mean_y - mean_x @ weights)))
+    return solutions
 
 
 class _Standardiser:
     """Column means and standard deviations of training rows (a constant column keeps scale 1)."""
 
-    def __init__(self, columns: np.ndarray):
-        self.mean = columns.mean(axis=0)
-        std = columns.std(axis=0)
-        self.std = np.where(std > 0, std, 1.0)
+    def __init__(self, columns: torch.Tensor):
+        self.mean = columns.mean(dim=0)
+        std = columns.std(dim=0, correction=0)
+        self.std = torch.where(std > 0, std, torch.ones_like(std))
 
-    def __call__(self, columns: np.ndarray) -> np.ndarray:
+    def __call__(self, columns: torch.Tensor) -> torch.Tensor:
         return (columns - self.mean) / self.std
 
 
-def expand(base: np.ndarray) -> np.ndarray:
+def expand(base: torch.Tensor) -> torch.Tensor:
     """[N, D] → [N, D + D(D+1)/2]: the columns, then every product z_i z_j with i ≤ j (squares included)."""
-    rows, cols = np.triu_indices(base.shape[1])
-    return np.concatenate([base, base[:, rows] * base[:, cols]], axis=1)
+    rows, cols = torch.triu_indices(base.shape[1], base.shape[1])
+    return torch.cat([base, base[:, rows] * base[:, cols]], dim=1)
 
 
 class _Design:
     """The regression's design fitted on training base features [N, D]: standardise, expand, standardise again."""
 
-    def __init__(self, base: np.ndarray):
+    def __init__(self, base: torch.Tensor):
         self.base = _Standardiser(base)
         self.expanded = _Standardiser(expand(self.base(base)))
 
-    def __call__(self, base: np.ndarray) -> np.ndarray:
+    def __call__(self, base: torch.Tensor) -> torch.Tensor:
         return self.expanded(expand(self.base(base)))
 
 
@@ -246,7 +256,7 @@ class CoverageOnlyPredictor:
         self.alpha: float | None = None
         self.cv_errors: dict[float, float] = {}
         self.design: _Design | None = None
-        self.weights: np.ndarray | None = None
+        self.weights: torch.Tensor | None = None
         self.intercept = 0.0
 
     @property
@@ -259,7 +269,7 @@ class CoverageOnlyPredictor:
             names.append(str(self.time_left_key))
         return names
 
-    def base_features(self, data: TensorDictBase) -> np.ndarray:
+    def base_features(self, data: TensorDictBase) -> torch.Tensor:
         """float64 [N, D]: the base features of ``data`` (OpereError naming a missing or malformed key)."""
         columns = [_steps(data, self.step_key)[:, None].astype(np.float64), _column(data, keys.COVERAGE, (3,))]
         if self.frontier:
@@ -268,12 +278,12 @@ class CoverageOnlyPredictor:
             columns.append((candidates[..., FRONTIER_FEATURE] * mask).sum(axis=1, keepdims=True))
         if self.time_left_key is not None:
             columns.append(_column(data, self.time_left_key, ())[:, None])
-        return np.concatenate(columns, axis=1)
+        return torch.from_numpy(np.concatenate(columns, axis=1))
 
     def fit(self, data: TensorDictBase) -> CoverageOnlyPredictor:
         """Choose the ridge strength by leave-one-episode-out CV on ``data`` [N], then fit on all of it; returns ``self``."""
         base = self.base_features(data)
-        target = _column(data, self.return_key, ())
+        target = torch.from_numpy(_column(data, self.return_key, ()))
         _require_rows(base.shape[0], self.name)
         if len(self.alphas) == 1:
             self.alpha, self.cv_errors = self.alphas[0], {}
@@ -281,21 +291,20 @@ class CoverageOnlyPredictor:
             episodes = episode_index(data, step_key=self.step_key, episode_key=self.episode_key)
             if episodes[-1] < 1:
                 raise OpereError(f"{self.name}: cross-validation over the ridge strength needs at least 2 training episodes, got 1")
-            self.cv_errors = self.cross_validate(base, target, episodes)
+            self.cv_errors = self.cross_validate(base, target, torch.from_numpy(episodes))
             self.alpha = min(self.alphas, key=lambda a: (self.cv_errors[a], -a))
         self.design = _Design(base)
         self.weights, self.intercept = ridge(self.design(base), target, self.alpha)
         return self
 
-    def cross_validate(self, base: np.ndarray, target: np.ndarray, episodes: np.ndarray) -> dict[float, float]:
+    def cross_validate(self, base: torch.Tensor, target: torch.Tensor, episodes: torch.Tensor) -> dict[float, float]:
         """Each strength's mean squared error over every row, each row predicted by a fit without its episode."""
         squared = dict.fromkeys(self.alphas, 0.0)
         for episode in range(int(episodes[-1]) + 1):
             held = episodes == episode
             design = _Design(base[~held])
             train, test = design(base[~held]), design(base[held])
-            for alpha in self.alphas:
-                weights, intercept = ridge(train, target[~held], alpha)
+            for alpha, (weights, intercept) in zip(self.alphas, ridge_path(train, target[~held], self.alphas)):
                 squared[alpha] += float(((test @ weights + intercept - target[held]) ** 2).sum())
         return {alpha: total / target.shape[0] for alpha, total in squared.items()}
 
@@ -303,7 +312,7 @@ class CoverageOnlyPredictor:
         """float64 [N]: the fitted regression at each row."""
         if self.design is None:
             raise RuntimeError(f"{self.name}: call fit before predict")
-        return torch.from_numpy(self.design(self.base_features(data)) @ self.weights + self.intercept)
+        return self.design(self.base_features(data)) @ self.weights + self.intercept
 
 
 def fit_baselines(train: TensorDictBase, *, time_left_key: NestedKey | None = None) -> dict[str, TimeOnlyPredictor | CoverageOnlyPredictor]:

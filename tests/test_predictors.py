@@ -108,7 +108,8 @@ def test_time_only_fills_steps_no_training_row_has_from_the_nearest_step_below()
 def test_ridge_matches_numpy_least_squares_on_the_augmented_system(alpha):
     rng = np.random.default_rng(1)
     features, target = rng.normal(size=(30, 4)) * [1.0, 5.0, 0.1, 2.0] + [3.0, -1.0, 0.0, 7.0], rng.normal(size=30)
-    weights, intercept = ridge(features, target, alpha)
+    weights, intercept = ridge(torch.from_numpy(features), torch.from_numpy(target), alpha)
+    weights = weights.numpy()
     # Independent: [1 X] [b; w] ≈ y with rows √α·e_j penalising w only, solved by numpy's least squares.
     system = np.block([[np.ones((30, 1)), features], [np.zeros((4, 1)), np.sqrt(alpha) * np.eye(4)]])
     solution = np.linalg.lstsq(system, np.concatenate([target, np.zeros(4)]), rcond=None)[0]
@@ -123,8 +124,8 @@ def test_ridge_without_penalty_on_a_constant_column_gives_it_no_weight():
     rng = np.random.default_rng(2)
     features = np.concatenate([rng.normal(size=(20, 2)), np.full((20, 1), 4.0)], axis=1)
     target = features[:, 0] - 2 * features[:, 1] + 0.5
-    weights, intercept = ridge(features, target, 0.0)
-    np.testing.assert_allclose(weights, [1.0, -2.0, 0.0], atol=1e-12)
+    weights, intercept = ridge(torch.from_numpy(features), torch.from_numpy(target), 0.0)
+    np.testing.assert_allclose(weights.numpy(), [1.0, -2.0, 0.0], atol=1e-12)
     assert intercept == pytest.approx(0.5, abs=1e-12)
 
 
