@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 from pathlib import Path
 
 import numpy as np
@@ -212,13 +214,56 @@ def test_bad_files_raise_opere_error_naming_the_file(tmp_path, content, suffix, 
         ("image: map.pgm\nresolution: 0.1\nfree_thresh: 0.9\n", "thresholds"),
         ("image: [unclosed\n", "unreadable map YAML"),
         ("image: map.pgm\nresolution: fine\n", "resolution must be a number"),
+        ("image: map.pgm\nresolution: -0.05\n", "resolution must be a positive number of metres per cell, got -0.05"),
+        ("image: map.pgm\nresolution: 0\n", "resolution must be a positive number"),
+        ("image: map.pgm\nresolution: .inf\n", "resolution must be a positive number"),
+        ("image: map.pgm\nresolution: .nan\n", "resolution must be a positive number"),
+        ("image: map.pgm\nresolution: 0.1\norigin: [.nan, 0, 0]\n", "origin must be finite"),
+        ("image: /etc/hostname\nresolution: 0.1\n", "names an absolute image path /etc/hostname"),
+        ("image: elsewhere/missing.pgm\nresolution: 0.1\n", "no such map image elsewhere/missing.pgm beside the YAML"),
     ],
 )
 def test_bad_yaml_raises_opere_error(tmp_path, yaml_text, message):
     write_pgm(tmp_path / "map.pgm", IMAGE)
     (tmp_path / "map.yaml").write_text(yaml_text)
-    with pytest.raises(OpereError, match=message):
+    with pytest.raises(OpereError, match=message) as caught:
         World.from_file(tmp_path / "map.yaml")
+    assert str(caught.value).startswith(str(tmp_path))  # names the YAML (or the image it names)
+
+
+def png_declaring(width: int, height: int) -> bytes:
+    """A 2x2 grey PNG whose header is rewritten to declare ``width`` x ``height`` (its CRC fixed)."""
+    import io
+    import struct
+    import zlib
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("L", (2, 2)).save(buffer, format="PNG")
+    data = bytearray(buffer.getvalue())
+    struct.pack_into(">II", data, 16, width, height)
+    struct.pack_into(">I", data, 29, zlib.crc32(bytes(data[12:29])))
+    return bytes(data)
+
+
+@pytest.mark.parametrize(
+    "suffix, content, message",
+    [
+        (".pgm", b"P5\n1000000 1000000\n255\n" + bytes(1000), "map of 1000000×1000000 cells, over the 64000000-cell limit"),
+        (".pgm", b"P2\n1000000 1000000\n255\n0 0 0\n", "map of 1000000×1000000 cells, over the 64000000-cell limit"),
+        (".png", png_declaring(1_000_000, 1_000_000), "map image over the 64000000-cell limit"),
+        (".png", png_declaring(9000, 9000), "map of 9000×9000 cells, over the 64000000-cell limit"),  # Pillow only warns
+    ],
+)
+def test_floor_plans_declaring_huge_sizes_are_refused_before_reading(tmp_path, suffix, content, message):
+    path = tmp_path / f"huge{suffix}"
+    path.write_bytes(content)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no DecompressionBombWarning either
+        with pytest.raises(OpereError, match=message) as caught:
+            World.from_file(path, resolution=0.05)
+    assert str(path) in str(caught.value)
 
 
 # ---- real floor plans -------------------------------------------------------------------

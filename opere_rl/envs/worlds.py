@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property, partial
 from os import PathLike
@@ -34,6 +35,8 @@ START_CLEARANCE_M = 0.5
 ROS_OCCUPIED_THRESH, ROS_FREE_THRESH = 0.65, 0.196
 #: The KTH floor-plan format (``occ_map.npy``): cell values and resolution.
 NPY_WALL, NPY_FREE, NPY_RESOLUTION = 0, 254, 0.1
+#: The most cells a floor-plan file may declare (an 8000 x 8000 map): checked before its raster is read.
+MAX_MAP_CELLS = 64_000_000
 
 _EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity for ndimage.label
 
@@ -227,7 +230,12 @@ def _map_metadata(path: Path) -> dict[str, Any]:
         meta = _read_yaml(path)
         if "image" not in meta:
             raise OpereError("map YAML has no 'image' field", path)
-        meta["image"] = path.parent / str(meta["image"])
+        named = Path(str(meta["image"]))
+        if named.is_absolute():
+            raise OpereError(f"map YAML names an absolute image path {named}: name it relative to the YAML's folder", path)
+        meta["image"] = path.parent / named
+        if not meta["image"].is_file():
+            raise OpereError(f"no such map image {named} beside the YAML (looked for {meta['image']})", path)
         return meta
     for suffix in (".yaml", ".yml"):
         beside = path.with_suffix(suffix)
@@ -258,6 +266,10 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     for key in ("resolution", "negate", "occupied_thresh", "free_thresh"):
         if key in meta and not isinstance(meta[key], (int, float)):
             raise OpereError(f"map YAML {key} must be a number, got {meta[key]!r}", path)
+    if "resolution" in meta and not (0 < meta["resolution"] < float("inf")):
+        raise OpereError(f"map YAML resolution must be a positive number of metres per cell, got {meta['resolution']!r}", path)
+    if "origin" in meta and not np.isfinite(meta["origin"]).all():
+        raise OpereError(f"map YAML origin must be finite, got {list(meta['origin'])}", path)
     if meta.get("mode", "trinary") not in ("trinary", "scale"):
         raise OpereError(f"map YAML mode {meta['mode']!r} is not supported (trinary or scale)", path)
     return meta
@@ -267,22 +279,29 @@ _PGM_TOKEN = re.compile(rb"(?:\s|#[^\r\n]*)*(\d+)")
 
 
 def _read_pgm(path: Path) -> np.ndarray:
-    """float64 [H, W] grey values scaled to 0..255 from a binary (P5) or plain (P2) PGM, row 0 at the top."""
-    data = path.read_bytes()
-    if data[:2] not in (b"P5", b"P2"):
-        raise OpereError(f"not a PGM (P5 or P2) image: starts with {data[:2]!r}", path)
-    header, pos = [], 2
-    for _ in range(3):
-        match = _PGM_TOKEN.match(data, pos)
-        if match is None:
-            raise OpereError("PGM header is incomplete (width, height, maxval)", path)
-        header.append(int(match.group(1)))
-        pos = match.end()
-    width, height, maxval = header
-    if not 0 < maxval < 65536 or width == 0 or height == 0:
-        raise OpereError(f"PGM header is invalid: {width}×{height}, maxval {maxval}", path)
-    if data[:2] == b"P5":
+    """float64 [H, W] grey values scaled to 0..255 from a binary (P5) or plain (P2) PGM, row 0 at the top.
+
+    The header is read and its size checked before the raster, which is read only as far as it declares
+    (a plain PGM's values: at most 64 characters each, separators and comments included)."""
+    with open(path, "rb") as file:
+        data = file.read(1 << 16)
+        if data[:2] not in (b"P5", b"P2"):
+            raise OpereError(f"not a PGM (P5 or P2) image: starts with {data[:2]!r}", path)
+        header, pos = [], 2
+        for _ in range(3):
+            match = _PGM_TOKEN.match(data, pos)
+            if match is None:
+                raise OpereError("PGM header is incomplete (width, height, maxval)", path)
+            header.append(int(match.group(1)))
+            pos = match.end()
+        width, height, maxval = header
+        if not 0 < maxval < 65536 or width == 0 or height == 0:
+            raise OpereError(f"PGM header is invalid: {width}×{height}, maxval {maxval}", path)
+        _check_cells(width, height, path)
         dtype = np.dtype(">u2") if maxval > 255 else np.dtype(np.uint8)
+        wanted = pos + 1 + width * height * (dtype.itemsize if data[:2] == b"P5" else 64)
+        data += file.read(max(0, wanted - len(data)))
+    if data[:2] == b"P5":
         raster = data[pos + 1 : pos + 1 + width * height * dtype.itemsize]
         values = np.frombuffer(raster, dtype=dtype)
     else:
@@ -299,13 +318,28 @@ def _read_image(path: Path) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as picture:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the size is checked here
+            picture = Image.open(path)
+    except Image.DecompressionBombError as error:
+        raise OpereError(f"map image over the {MAX_MAP_CELLS}-cell limit ({error})", path) from None
+    except (OSError, ValueError, UnidentifiedImageError) as error:
+        raise OpereError(f"unreadable map image: {error}", path) from error
+    try:
+        with picture:
+            _check_cells(*picture.size, path)
             if picture.mode == "I;16":
                 return np.asarray(picture, dtype=np.float64) / 257.0
             rgb = np.asarray(picture.convert("RGB"), dtype=np.float64)
     except (OSError, ValueError, UnidentifiedImageError) as error:
         raise OpereError(f"unreadable map image: {error}", path) from error
     return rgb.mean(axis=2)
+
+
+def _check_cells(width: int, height: int, path: Path) -> None:
+    """OpereError for a floor plan declaring more than :data:`MAX_MAP_CELLS` cells."""
+    if width * height > MAX_MAP_CELLS:
+        raise OpereError(f"map of {width}×{height} cells, over the {MAX_MAP_CELLS}-cell limit", path)
 
 
 def _classify(grey: np.ndarray, negate: bool, occupied_thresh: float, free_thresh: float, path: Path) -> tuple[np.ndarray, np.ndarray]:
