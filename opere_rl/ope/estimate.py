@@ -29,9 +29,11 @@ from opere_rl.errors import OpereError
 from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, OBSERVATION, REWARD, TARGET_ACTION_PROBS, TERMINATED
 from opere_rl.ope import importance, tabular as tab
 from opere_rl.ope.bootstrap import bootstrap_estimates, bootstrap_weights, percentile_interval, standard_error
-from opere_rl.ope.episodes import discounted_returns, episode_lengths, episode_mask, episode_of_step, first_steps, pad_episodes
+from opere_rl.ope.collected import contiguous_episodes
+from opere_rl.ope.episodes import discounted_returns, episode_mask, episode_of_step, first_steps, pad_episodes
 from opere_rl.ope.neural import NeuralTraining, dice_estimator, fit_fqe, training_data
 
+OLD_LOG_PROB = "sample_log_prob"
 MEAN_METHODS = ("mc", "is", "pdis", "dr")  # and ``fqe`` from a given Q model
 WEIGHTED_METHODS = ("wis", "wpdis", "wdr")
 TABULAR_METHODS = ("fqe", "dualdice", "bestdice")
@@ -85,15 +87,21 @@ def estimate(
     """Estimate E_π[Σ_t γ^t r_t] of ``target_policy`` from the logged episodes in ``data``.
 
     Args:
-        data: flat steps [N] in the key contract, episodes contiguous and in time
-            order, or a replay buffer holding them (e.g. from
-            :func:`opere_rl.data.load_dataset`; its whole storage is read). Reads
-            ``keys.episode``, ``keys.reward`` (float [N, 1]) and, by method, ``keys.action`` (int64 [N]), ``keys.action_log_prob`` (the
-            behaviour log-probability, float [N]; IS-type methods), ``keys.observation``
-            and ``keys.terminated`` and the sub-TensorDict ``keys.next`` (tabular
-            methods: int64 state indices in ``observation`` and its next value).
-        target_policy: a TensorDict module (or a callable taking a TensorDict) that
-            writes ``keys.target_action_probs`` float [N, K]; called on a shallow
+        data: logged steps: flat [N] in the key contract (an episode id per
+            step), TorchRL collector output as collected (any batch shape,
+            episodes by ``("collector", "traj_ids")``, ended by ``keys.next``'s
+            done/terminated/truncated flags; episodes still running are left
+            out with a warning), or a replay buffer holding either (read in
+            time order; see :func:`opere_rl.ope.collected.contiguous_episodes`).
+            Reads ``keys.reward`` (float [N, 1]) and, by method, ``keys.action``
+            (indices [N] or one-hot [N, K]), ``keys.action_log_prob`` (the
+            behaviour log-probability [N], ``"sample_log_prob"`` where absent;
+            IS-type methods), ``keys.observation`` and ``keys.terminated`` and
+            the sub-TensorDict ``keys.next`` (tabular methods: int64 state
+            indices, or one-hot rows, in ``observation`` and its next value).
+        target_policy: a TensorDict module (or a callable taking a TensorDict)
+            giving action probabilities [N, K] (see :func:`target_action_probs`:
+            ``keys.target_action_probs``, a distribution, ``probs`` or ``logits``); called on a shallow
             copy of ``data`` (and of ``data[keys.next]`` for the tabular methods),
             so ``data`` is left unchanged.
         method: ``mc`` (mean discounted return; on-policy data), ``is``, ``wis``,
@@ -128,8 +136,7 @@ def estimate(
     on the CPU in float64.
     """
     _check_arguments(method, gamma, tabular, n_bootstrap, confidence, neural)
-    data = data.storage[:] if isinstance(data, ReplayBuffer) else data
-    lengths = episode_lengths(_column(data, keys.episode, torch.int64))
+    data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next)
     estimator, terms = _estimator(method, data, target_policy, lengths, gamma, tabular, q_function, keys, neural, seed)
     n_episodes = len(lengths)
     value = float(estimator(torch.ones(1, n_episodes, dtype=torch.float64))[0])
@@ -143,17 +150,47 @@ def estimate(
 def target_action_probs(
     target_policy: Callable[[TensorDictBase], TensorDictBase | None], data: TensorDictBase, key: NestedKey
 ) -> torch.Tensor:
-    """float64 [N, K]: the target policy's action probabilities on ``data`` [N] (run on a shallow copy)."""
+    """float64 [N, K]: the target policy's action probabilities on ``data`` [N] (run on a shallow copy).
+
+    Read, in this order, from what the policy writes at ``key``; from its
+    distribution (``get_dist``, e.g. a ``ProbabilisticActor`` as it is); or from
+    the ``"probs"`` or ``"logits"`` it writes. Only keys the policy wrote count
+    for ``probs`` and ``logits`` (the data's own, the behaviour policy's, are not read).
+    """
     inputs = data.copy()
     with torch.no_grad():
-        output = target_policy(inputs)
-    output = inputs if output is None else output
-    if not isinstance(output, TensorDictBase) or key not in output.keys(include_nested=True):
-        raise OpereError(f"the target policy did not write {key!r}: it must write the action probabilities [N, K] there")
-    probs = output.get(key).as_subclass(torch.Tensor).detach().cpu().to(torch.float64)
+        if hasattr(target_policy, "get_dist") and not _writes(target_policy, key):
+            probs = target_policy.get_dist(inputs).probs
+        else:
+            output = target_policy(inputs)
+            probs = _written_probs(data, inputs if output is None else output, key)
+    probs = probs.as_subclass(torch.Tensor).detach().cpu().to(torch.float64)
     if probs.ndim != 2 or probs.shape[0] != data.shape[0]:
-        raise OpereError(f"the target policy's {key!r} must be [N, K] = [{data.shape[0]}, K], got {list(probs.shape)}")
+        raise OpereError(f"the target policy's action probabilities must be [N, K] = [{data.shape[0]}, K], got {list(probs.shape)}")
     return probs
+
+
+def _writes(policy: Callable, key: NestedKey) -> bool:
+    """Whether a TensorDict module declares ``key`` among its ``out_keys``."""
+    return key in getattr(policy, "out_keys", ())
+
+
+def _written_probs(data: TensorDictBase, output: object, key: NestedKey) -> torch.Tensor:
+    """Probabilities [N, K] from a policy's output: ``key``, ``"probs"`` or softmaxed ``"logits"`` it wrote, or a distribution."""
+    if isinstance(output, torch.distributions.Distribution):
+        return output.probs
+    if not isinstance(output, TensorDictBase):
+        raise OpereError(f"the target policy returned {type(output).__name__}: it must write action probabilities into the TensorDict")
+    before = data.keys(include_nested=True)
+    present = output.keys(include_nested=True)
+    written = [k for k in (key, "probs", "logits") if k in present and (k == key or k not in before or output.get(k) is not data.get(k))]
+    if not written:
+        raise OpereError(
+            f"the target policy did not write {key!r}, 'probs' or 'logits' and has no get_dist: it must give the action "
+            "probabilities [N, K]"
+        )
+    probs = output.get(written[0])
+    return probs.softmax(-1) if written[0] == "logits" else probs
 
 
 def log_importance_ratios(probs: torch.Tensor, action: torch.Tensor, behaviour_log_prob: torch.Tensor) -> torch.Tensor:
@@ -334,22 +371,26 @@ def _model_values(
 
 def _log_ratios(data: TensorDictBase, probs: torch.Tensor, keys: OPEKeys) -> torch.Tensor:
     """float64 [N]: log π(a|s) − log μ(a|s); OpereError if the behaviour propensities are missing or not finite."""
-    if keys.action_log_prob not in data.keys(include_nested=True):
+    log_prob_key = keys.action_log_prob
+    if log_prob_key not in data.keys(include_nested=True) and OLD_LOG_PROB in data.keys():
+        log_prob_key = OLD_LOG_PROB  # TorchRL's name before action_log_prob
+    if log_prob_key not in data.keys(include_nested=True):
         raise OpereError(
             f"the data has no logged propensities ({keys.action_log_prob!r}, the behaviour policy's log-probability "
             "of each logged action), which importance-sampling methods need: fit a behaviour policy to the data by "
             "behaviour cloning (e.g. torchrl.objectives.BCLoss) and store its log-probability of each logged action "
             f"as {keys.action_log_prob!r}"
         )
-    behaviour = _column(data, keys.action_log_prob, torch.float64)
+    behaviour = _column(data, log_prob_key, torch.float64)
     if not torch.isfinite(behaviour).all():
-        raise OpereError(f"{keys.action_log_prob!r} has non-finite values: a logged action must have positive behaviour probability")
+        raise OpereError(f"{log_prob_key!r} has non-finite values: a logged action must have positive behaviour probability")
     return log_importance_ratios(probs, _actions(data, probs.shape[-1], keys), behaviour)
 
 
 def _actions(data: TensorDictBase, n_actions: int, keys: OPEKeys) -> torch.Tensor:
-    """int64 [N]: the logged actions; OpereError if they are not indices into the K target probabilities."""
+    """int64 [N]: the logged actions (indices, or one-hot [N, K]); OpereError if they are not indices into the K target probabilities."""
     action = data.get(keys.action).as_subclass(torch.Tensor).cpu().reshape(data.shape[0], -1)
+    action = _one_hot_to_index(action, n_actions)
     if action.shape[1] != 1 or action.dtype != torch.int64:
         raise OpereError(f"{keys.action!r} must be int64 action indices [N], got {action.dtype} {list(action.shape)}")
     action = action.squeeze(1)
@@ -358,9 +399,21 @@ def _actions(data: TensorDictBase, n_actions: int, keys: OPEKeys) -> torch.Tenso
     return action
 
 
+def _one_hot_to_index(values: torch.Tensor, n: int) -> torch.Tensor:
+    """[N, n] one-hot rows (any dtype, exactly one 1 each) -> int64 [N, 1]; other tensors unchanged."""
+    if values.ndim != 2 or values.shape[1] != n or n == 1:
+        return values
+    ones, zeros = values == 1, values == 0
+    if not ((ones | zeros).all() and (ones.sum(-1) == 1).all()):
+        return values
+    return ones.to(torch.int64).argmax(-1, keepdim=True)
+
+
 def _state_index(data: TensorDictBase, key: NestedKey) -> torch.Tensor:
     """int64 [N]: tabular state indices read from ``key``; OpereError unless int64 with one index per step."""
     state = data.get(key).as_subclass(torch.Tensor).cpu()
+    if state.ndim == 2 and state.shape[1] > 1:
+        state = _one_hot_to_index(state, state.shape[1])
     if state.dtype != torch.int64 or state.numel() != data.shape[0]:
         raise OpereError(f"tabular methods need int64 state indices [N] in {key!r}, got {state.dtype} {list(state.shape)}")
     return state.reshape(-1)
