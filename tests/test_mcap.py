@@ -906,3 +906,92 @@ def test_corrupted_files_raise_or_read_the_original(pristine, data):
     with time_limit(10):
         result = read_or_error(path, topics=ALL_TOPICS)
     assert isinstance(result, OpereError) or same_list(result, original)
+
+
+# -- field-by-field mutation of valid records ---------------------------------------------
+
+
+def record_fields(content: bytes) -> list[tuple[int, int]]:
+    """(offset, size) of each integer field of every record of a valid file (with the records inside
+    uncompressed chunks and the 4-byte words of each message payload), from the MCAP layout."""
+    fields = []
+
+    def u32(at: int) -> int:
+        return struct.unpack_from("<I", content, at)[0]
+
+    def walk(position: int, end: int) -> None:
+        while position + 9 <= end:
+            opcode, length = struct.unpack_from("<BQ", content, position)
+            body, fields_here = position + 9, [(position, 1), (position + 1, 8)]
+            if opcode == 0x06:  # chunk: times, uncompressed size, CRC, compression, records length
+                compression_length = u32(body + 28)
+                records = body + 32 + compression_length
+                fields_here += [(body, 8), (body + 8, 8), (body + 16, 8), (body + 24, 4), (body + 28, 4), (records, 8)]
+                if compression_length == 0:
+                    walk(records + 8, body + length)
+            elif opcode == 0x05:  # message: channel, sequence, log and publish time, payload words
+                fields_here += [(body, 2), (body + 2, 4), (body + 6, 8), (body + 14, 8)]
+                fields_here += [(at, 4) for at in range(body + 22, body + length - 3, 4)]
+            elif opcode == 0x03:  # schema: id, name length
+                fields_here += [(body, 2), (body + 2, 4)]
+            elif opcode == 0x04:  # channel: id, schema id, topic length
+                fields_here += [(body, 2), (body + 2, 2), (body + 4, 4)]
+            elif opcode == 0x08:  # chunk index: times, offset, length, channel map length
+                fields_here += [(body + 8 * i, 8) for i in range(4)] + [(body + 32, 4)]
+            elif opcode == 0x02:  # footer: summary start, summary offset start, CRC
+                fields_here += [(body, 8), (body + 8, 8), (body + 16, 4)]
+            fields.extend(fields_here)
+            position = body + length
+
+    walk(8, len(content) - 8)
+    return fields
+
+
+def crcs_cleared(content: bytearray) -> None:
+    """Zero the chunk and summary CRCs (0 = not checked), as a file built to get past them would."""
+    position = 8
+    while position + 9 <= len(content) - 8:
+        opcode, length = struct.unpack_from("<BQ", content, position)
+        if opcode == 0x06:
+            struct.pack_into("<I", content, position + 9 + 24, 0)
+        elif opcode == 0x02:
+            struct.pack_into("<I", content, position + 9 + 16, 0)
+        if length > len(content):
+            return
+        position += 9 + length
+
+
+STREAM_TYPES = (LaserScan, Pose2D, CameraFrame, OccupancyMap, PointCloud, Decision, Detections)
+
+
+@FUZZ
+@given(data=st.data())
+def test_mutated_fields_raise_or_read_stream_messages(pristine, data):
+    """A valid file with one integer field (any record's, a payload's word) set to an edge or random
+    value, CRCs cleared so the change reaches the decoders: an OpereError naming the file, or stream
+    messages; never another exception or a hang."""
+    content, original, path = pristine
+    fields = record_fields(content)
+    offset, size = data.draw(st.sampled_from(fields))
+    top = 2 ** (8 * size) - 1
+    old = int.from_bytes(content[offset : offset + size], "little")
+    value = data.draw(st.one_of(st.sampled_from([0, 1, top, top // 2 + 1, (old + 1) & top, (old - 1) & top]), st.integers(0, top)))
+    mutated = bytearray(content)
+    mutated[offset : offset + size] = value.to_bytes(size, "little")
+    crcs_cleared(mutated)
+    path.write_bytes(bytes(mutated))
+    with time_limit(10):
+        for options in ({}, {"recover": True}):
+            result = read_or_error(path, topics=ALL_TOPICS, **options)
+            assert isinstance(result, OpereError) or all(isinstance(m, STREAM_TYPES) for m in result)
+
+
+def test_record_fields_cover_every_record_kind(pristine):
+    """Header, schema, channel, chunk, chunk index and footer fields, and, where chunks are uncompressed,
+    the message records inside them and their payload words."""
+    content, _, path = pristine
+    fields = record_fields(content)
+    opcodes = {content[offset] for offset, size in fields if size == 1}
+    assert {0x01, 0x02, 0x03, 0x04, 0x06, 0x08} <= opcodes
+    assert (0x05 in opcodes) == (path.parent.name.startswith("damage_none"))
+    assert len(fields) == len(set(fields))
