@@ -211,7 +211,8 @@ class MinEnsembleValue(TensorDictModuleBase):
         >>> value = MinEnsembleValue(lambda: DualEncoderValueNet(), num_members=2).eval()
         >>> images = lambda: torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
         >>> td = TensorDict(pixels=images(), map_image=images(), batch_size=[4])
-        >>> value(td)["state_value"].shape, td["state_value_members"].shape
+        >>> out = value(td.copy())
+        >>> out["state_value"].shape, out["state_value_members"].shape
         (torch.Size([4, 1]), torch.Size([4, 2, 1]))
         >>> td["next"] = TensorDict(
         ...     pixels=images(), map_image=images(), reward=torch.ones(4, 1),

@@ -1,4 +1,4 @@
-"""Policy-value estimators: importance sampling, doubly robust, FQE and DICE (tabular or neural), with bootstrap intervals.
+"""Policy-value estimators: importance sampling, doubly robust, FQE and DICE (tabular or neural), with bootstrap intervals; off-policy selection.
 
 :func:`estimate` is the entry point; :mod:`~opere_rl.ope.importance`,
 :mod:`~opere_rl.ope.tabular`, :mod:`~opere_rl.ope.episodes` and
@@ -7,13 +7,19 @@
 
 from opere_rl.ope.estimate import METHODS, OPEKeys, OPEResult, estimate, log_importance_ratios, target_action_probs
 from opere_rl.ope.neural import NeuralTraining
+from opere_rl.ope.select import Metric, Selection, plot_selection, select, selection_metrics
 
 __all__ = [
     "METHODS",
+    "Metric",
     "NeuralTraining",
     "OPEKeys",
     "OPEResult",
+    "Selection",
     "estimate",
     "log_importance_ratios",
+    "plot_selection",
+    "select",
+    "selection_metrics",
     "target_action_probs",
 ]

@@ -17,7 +17,7 @@ is V = L^π ρ, with L^π the expected discounted episode length under π
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch
@@ -47,13 +47,19 @@ Estimator = Callable[[torch.Tensor], torch.Tensor]
 
 @dataclass(frozen=True)
 class OPEResult:
-    """A policy-value estimate: the value, its standard error, a bootstrap interval, the number of episodes."""
+    """A policy-value estimate: the value, its standard error, a bootstrap interval, the number of episodes.
+
+    ``resamples`` holds the estimate on each bootstrap resample of the
+    episodes; the same data and ``seed`` draw the same resamples for every
+    policy, so they pair up across policies (what :func:`opere_rl.ope.select` uses).
+    """
 
     value: float
     stderr: float
     ci_low: float
     ci_high: float
     n_episodes: int
+    resamples: tuple[float, ...] = field(default=(), repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -144,7 +150,9 @@ def estimate(
     resampled = bootstrap_estimates(estimator, weights)
     stderr = standard_error(terms) if terms is not None else float(resampled.std())
     ci_low, ci_high = percentile_interval(resampled, confidence)
-    return OPEResult(value=value, stderr=stderr, ci_low=ci_low, ci_high=ci_high, n_episodes=n_episodes)
+    return OPEResult(
+        value=value, stderr=stderr, ci_low=ci_low, ci_high=ci_high, n_episodes=n_episodes, resamples=tuple(resampled.tolist())
+    )
 
 
 def target_action_probs(
