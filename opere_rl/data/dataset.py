@@ -21,6 +21,7 @@ reading it into memory.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -88,7 +89,8 @@ def build_dataset(
 
     Raises:
         OpereError: ``path`` exists (without ``overwrite``, or is not a
-            dataset), or the input breaks the key contract. Nothing is left at
+            dataset), the input breaks the key contract, or the disk cannot take
+            the files (full, or a file size limit). Nothing is left at
             ``path`` then, nor any temporary folder.
     """
     path = Path(path).absolute()
@@ -103,6 +105,14 @@ def build_dataset(
         storage = _merge_chunks(chunks, built / STORAGE_DIR)
         _write_meta(built, storage, gamma=gamma, num_episodes=num_episodes, schema=schema)
         _move_into_place(built, path, work)
+    except OSError as error:
+        if error.errno not in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):  # a full disk, a file size limit
+            raise
+        raise OpereError(f"cannot write the dataset: {error.strerror}", path) from error
+    except RuntimeError as error:  # a memmap file that cannot grow (ENOSPC, EFBIG), as tensordict reports it
+        if "unable to resize file" not in str(error):
+            raise
+        raise OpereError(f"cannot write the dataset: {str(error).rsplit(': ', 1)[-1]}", path) from error
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return load_dataset(path, batch_size=batch_size, sampler=sampler)
