@@ -42,6 +42,7 @@ CANDIDATE_FEATURES = (
     "bearing",  # radians, atan2(y, x): the heading change to face it
     "frontier_cells",  # size of the frontier cluster it serves
     "unseen_cells",  # camera-unseen known cells within the viewpoint radius
+    "current_goal",  # 1 on the candidate that continues the goal being pursued, else 0 (0 where nobody tracks goals)
 )
 NUM_CANDIDATE_FEATURES = len(CANDIDATE_FEATURES)
 

@@ -254,7 +254,8 @@ def test_candidates_in_the_robot_frame():
     pose = Pose2D(0.0, 0.05, 0.05, np.pi / 2)  # facing +y: the opening is to the robot's right
     candidates, mask = candidate_viewpoints(grid, pose, CandidateOptions(num_candidates=4, max_piece_cells=1000))
     assert mask.tolist() == [True, False, False, False]
-    x, y, distance, bearing, size, unseen = candidates[0].tolist()
+    x, y, distance, bearing, size, unseen, current_goal = candidates[0].tolist()
+    assert current_goal == 0.0  # the map knows no goal
     # The frontier is the room's right column (21 cells); its middle cell is at (2.05, 0.05).
     assert (x, y) == (pytest.approx(0.0, abs=1e-5), pytest.approx(-2.0, abs=1e-5))
     assert distance == pytest.approx(2.0, abs=1e-5)
@@ -264,6 +265,14 @@ def test_candidates_in_the_robot_frame():
     # rows of the room and its two walls (23).
     assert unseen == 21 * 23
     assert not candidates[1:].any()
+    # A filter (a planner's blacklist) drops the viewpoint it rules out before the K are chosen, and only that.
+    _, none_left = candidate_viewpoints(grid, pose, CandidateOptions(num_candidates=4, max_piece_cells=1000),
+                                        keep=lambda wx, wy: np.hypot(wx - 2.05, wy - 0.05) > 0.5)
+    assert not none_left.any()
+    same, same_mask = candidate_viewpoints(grid, pose, CandidateOptions(num_candidates=4, max_piece_cells=1000),
+                                           keep=lambda wx, wy: np.hypot(wx - 5.0, wy) > 0.5)
+    np.testing.assert_array_equal(same, candidates)
+    np.testing.assert_array_equal(same_mask, mask)
 
 
 # ---- the state image ----------------------------------------------------------------

@@ -26,17 +26,17 @@ from opere_rl.envs.policies import (
 from opere_rl.keys import ACTION, ACTION_LOG_PROB, CANDIDATE_MASK, CANDIDATES, TARGET_ACTION_PROBS
 
 
-def candidate(distance: float, bearing: float, frontier: float, unseen: float) -> list[float]:
+def candidate(distance: float, bearing: float, frontier: float, unseen: float, current_goal: float = 0.0) -> list[float]:
     """One candidate row (x, y derived from distance and bearing)."""
-    return [distance * math.cos(bearing), distance * math.sin(bearing), distance, bearing, frontier, unseen]
+    return [distance * math.cos(bearing), distance * math.sin(bearing), distance, bearing, frontier, unseen, current_goal]
 
 
 def observation() -> dict[str, np.ndarray]:
-    """Four candidates, the third masked (its features would otherwise win)."""
+    """Four candidates, the third masked (its features would otherwise win), the second the current goal."""
     candidates = np.array(
         [
             candidate(2.0, 0.5, 10.0, 30.0),
-            candidate(5.0, -1.0, 40.0, 5.0),
+            candidate(5.0, -1.0, 40.0, 5.0, current_goal=1.0),
             candidate(0.5, 0.0, 400.0, 900.0),
             candidate(1.0, 2.5, 3.0, 0.0),
         ],
@@ -49,6 +49,7 @@ def hand_softmax(rows: list[list[float]], weights: FrontierWeights, temperature:
     """The FrontierPolicy formula computed row by row with math."""
     scores = [
         weights.frontier * math.log(1 + r[4]) + weights.unseen * math.log(1 + r[5]) - weights.distance * r[2] - weights.heading * abs(r[3])
+        + weights.persistence * r[6]
         for r in rows
     ]
     exps = [math.exp(s / temperature) for s in scores]
@@ -62,7 +63,8 @@ def random_batch(batch: int, k: int, seed: int) -> tuple[torch.Tensor, torch.Ten
     bearing = (torch.rand(batch, k, generator=gen) * 2 - 1) * math.pi
     frontier = torch.randint(0, 80, (batch, k), generator=gen).float()
     unseen = torch.randint(0, 500, (batch, k), generator=gen).float()
-    candidates = torch.stack([distance * bearing.cos(), distance * bearing.sin(), distance, bearing, frontier, unseen], dim=-1)
+    current = torch.nn.functional.one_hot(torch.randint(0, k + 1, (batch,), generator=gen), k + 1)[:, :k].float()  # none or one
+    candidates = torch.stack([distance * bearing.cos(), distance * bearing.sin(), distance, bearing, frontier, unseen, current], dim=-1)
     mask = torch.rand(batch, k, generator=gen) > 0.4
     mask[:, 0] |= ~mask.any(dim=-1)
     return candidates, mask
@@ -128,7 +130,7 @@ def test_masked_action_or_no_valid_candidate_is_an_error():
     for call in (policy.probs, policy, NearestFrontierPolicy().probs):
         with pytest.raises(ValueError, match="no valid candidate"):
             call(empty)
-    with pytest.raises(ValueError, match=r"\[\.\.\., K, 6\]"):
+    with pytest.raises(ValueError, match=r"\[\.\.\., K, 7\]"):
         policy.probs({CANDIDATES: np.zeros((4, 5), dtype=np.float32), CANDIDATE_MASK: np.ones(4, dtype=bool)})
 
 
@@ -173,8 +175,18 @@ def test_target_policy_differs_from_the_default_weighting():
     assert not np.allclose(target.probs(obs), FrontierPolicy().probs(obs))
 
 
+def test_nearest_frontier_keeps_the_current_goal():
+    obs = observation()  # candidate 1, the farthest valid one, continues the current goal
+    policy = NearestFrontierPolicy()
+    np.testing.assert_array_equal(policy.probs(obs), [0.0, 1.0, 0.0, 0.0])
+    obs[CANDIDATES][1, 6] = 0.0
+    obs[CANDIDATES][2, 6] = 1.0  # a masked candidate's flag counts for nothing
+    np.testing.assert_array_equal(policy.probs(obs), [0.0, 0.0, 0.0, 1.0])
+
+
 def test_nearest_frontier_picks_the_nearest_valid_candidate():
     obs = observation()  # the masked candidate 2 is the nearest of all
+    obs[CANDIDATES][:, 6] = 0.0  # no current goal
     policy = NearestFrontierPolicy()
     np.testing.assert_array_equal(policy.probs(obs), [0.0, 0.0, 0.0, 1.0])
     assert policy(obs) == 3
@@ -246,7 +258,7 @@ class ToyCandidateEnv(gym.Env):
     def __init__(self, k: int = 5):
         self.k = k
         self.observation_space = spaces.Dict(
-            {CANDIDATES: spaces.Box(-np.inf, np.inf, (k, 6), np.float32), CANDIDATE_MASK: spaces.MultiBinary(k)}
+            {CANDIDATES: spaces.Box(-np.inf, np.inf, (k, 7), np.float32), CANDIDATE_MASK: spaces.MultiBinary(k)}
         )
         self.action_space = spaces.Discrete(k)
         self.received: list[int] = []
@@ -254,7 +266,7 @@ class ToyCandidateEnv(gym.Env):
     def _observe(self) -> dict[str, np.ndarray]:
         self.mask = self.np_random.random(self.k) > 0.3
         self.mask[self.np_random.integers(self.k)] = True
-        return {CANDIDATES: self.np_random.random((self.k, 6)).astype(np.float32), CANDIDATE_MASK: self.mask.astype(np.int8)}
+        return {CANDIDATES: self.np_random.random((self.k, 7)).astype(np.float32), CANDIDATE_MASK: self.mask.astype(np.int8)}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)

@@ -23,6 +23,7 @@ import torch
 from scipy import ndimage
 
 from opere_rl import keys
+from opere_rl.envs.goals import GoalGuard
 from opere_rl.envs.inflation import InflatedObstacles
 from opere_rl.envs.planning import astar, follow_path
 from opere_rl.envs.render import CameraModel, render_camera
@@ -40,7 +41,7 @@ from opere_rl.rewards import RewardWeights, coverage_reward
 PLAN_MARGIN_M = 5.0
 #: A goal this close (metres) to the last step's keeps the last step's path.
 SAME_GOAL_M = 0.3
-#: Candidates this close (metres) to a goal found unreachable are masked.
+#: A path ending more than this (metres) short of its goal is worth planning again over the whole map.
 UNREACHABLE_RADIUS_M = 1.0
 #: The LiDAR's minimum range (metres): nearer returns read -inf.
 LIDAR_RANGE_MIN_M = 0.05
@@ -56,9 +57,17 @@ class ExplorationEnv(gym.Env):
     ``candidate_mask`` bool [K], ``pose`` float32 [3], ``coverage`` float32
     [3]. Action: ``Discrete(K)``, a valid candidate. Reward: the coverage
     reward of :mod:`opere_rl.rewards`. Terminated when no frontier candidate
-    remains anywhere on the map; truncated after ``max_steps``. ``info``:
-    ``lidar_coverage`` and ``camera_coverage`` (fractions of the world's free
-    cells reachable from the start), ``objects_found``, ``step``, ``time_s``.
+    remains anywhere on the map (blacklisted ones do not count); truncated
+    after ``max_steps``. ``info``: ``lidar_coverage`` and ``camera_coverage``
+    (fractions of the world's free cells reachable from the start),
+    ``objects_found``, ``step``, ``time_s``, and the goal guards' counts so far
+    (:mod:`opere_rl.envs.goals`): ``stalls``, ``goal_switches``,
+    ``progress_timeouts``, ``blacklisted``.
+
+    The goal guards of a frontier explorer hold: a viewpoint reached, not got
+    nearer to within a progress timeout, or found unreachable is blacklisted
+    for the episode and never offered again, and the candidate that continues
+    the goal being pursued carries ``current_goal`` = 1.
 
     Args:
         world: a :class:`World`, a procedural world's name ("corridor",
@@ -149,7 +158,7 @@ class ExplorationEnv(gym.Env):
             "time": 0.0,
             "step": 0,
             "path": np.zeros((0, 2)),
-            "unreachable": [],  # world (x, y) of goals the robot could not get nearer to
+            "guard": GoalGuard(),
             "plan": (None, np.zeros((0, 2)), False),  # (goal, waypoints still ahead, whether they reach it)
             "messages": [],
         }
@@ -165,12 +174,14 @@ class ExplorationEnv(gym.Env):
         if not 0 <= action < len(mask) or not mask[action]:
             raise ValueError(f"action {action} is not a valid candidate: valid ones are {np.flatnonzero(mask).tolist()}")
         pose = state["sensors"].pose
-        position, yaw = self._drive_toward(_to_world(pose, observation[keys.CANDIDATES][action, :2]), pose)
+        world_xy = _to_world(pose, observation[keys.CANDIDATES][:, :2])
+        state["guard"].choose(world_xy[action], world_xy[mask])
+        position, yaw, remaining_m, stuck = self._drive_toward(world_xy[action], pose)
         state["time"] += self.step_dt_s
         state["step"] += 1
         state["messages"] = []
         self._sense(Pose2D(state["time"], float(position[0]), float(position[1]), float(yaw)))
-        state["observation"] = self._observe()
+        state["observation"] = self._observe(remaining_m=remaining_m, cannot_get_nearer=stuck)
         new = state["observation"]
         before, after = torch.from_numpy(observation[keys.COVERAGE]), torch.from_numpy(new[keys.COVERAGE])
         reward = float(coverage_reward(before, after, self.reward_weights))
@@ -178,10 +189,11 @@ class ExplorationEnv(gym.Env):
         truncated = state["step"] >= self.max_steps and not terminated
         return self._copy_observation(), reward, terminated, truncated, self._info()
 
-    def _drive_toward(self, goal: np.ndarray, pose: Pose2D) -> tuple[np.ndarray, float]:
+    def _drive_toward(self, goal: np.ndarray, pose: Pose2D) -> tuple[np.ndarray, float, float, bool]:
         """Plan toward ``goal`` (or keep last step's path to the same goal), drive one
-        cycle along it; returns the new position [2] and heading. A goal the known map
-        lets the robot get no nearer to is remembered as unreachable."""
+        cycle along it; returns the new position [2], heading, the metres still to go
+        (the path left, plus the gap to the goal where it stops short) and whether the
+        cycle takes the robot as near to the goal as the known map lets it get."""
         state = self._state
         here = np.array([pose.x, pose.y])
         cached_goal, cached_path, cached_reaches = state["plan"]
@@ -194,12 +206,13 @@ class ExplorationEnv(gym.Env):
                 path, reaches, _ = self._plan(here, goal, margin_m=float(max(self.world.size_m)))
         stride = self.speed_mps * self.step_dt_s
         end = path[-1] if len(path) else here
-        if not reaches and np.hypot(*(end - here)) < stride and _gap(path, here, goal) > UNREACHABLE_RADIUS_M:
-            state["unreachable"].append(goal)
+        stuck = not reaches and np.hypot(*(end - here)) < stride  # this cycle ends as near as the known map allows
         state["path"] = path
         position, yaw, _ = follow_path(path, here, stride, yaw=pose.yaw)
-        state["plan"] = (goal, _remaining(path, here, stride), reaches)
-        return position, yaw
+        ahead = _remaining(path, here, stride)
+        state["plan"] = (goal, ahead, reaches)
+        to_go = _path_length(ahead, position) + (0.0 if reaches else _gap(path, here, goal))
+        return position, yaw, to_go, stuck
 
     def render(self) -> np.ndarray | None:
         """``rgb_array``: the top-down world (walls dark), the known map over it, the
@@ -278,38 +291,32 @@ class ExplorationEnv(gym.Env):
         """The LiDAR's scan at ``stamp`` before its readings: a full circle of ``lidar_beams``."""
         return scan_layout(self.lidar_beams, 2 * np.pi, LIDAR_RANGE_MIN_M, self.lidar_range_m, stamp)
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        """The state's observation. Candidates within :data:`UNREACHABLE_RADIUS_M` of a goal the
-        robot could not get nearer to are masked; where no valid candidate is left near the
-        robot, candidates come from the whole map."""
-        sensors = self._state["sensors"]
-        observation = sensors.observation(camera=True)
-        self._mask_unreachable(observation)
+    def _observe(self, *, remaining_m: float = np.inf, cannot_get_nearer: bool = False) -> dict[str, np.ndarray]:
+        """The state's observation, after the goal guards have seen the cycle's outcome
+        (``remaining_m`` to the goal, whether it ``cannot_get_nearer``). Candidates near a
+        blacklisted viewpoint are masked; where no valid candidate is left near the robot,
+        candidates come from the whole map; the one continuing the current goal is flagged."""
+        sensors, guard = self._state["sensors"], self._state["guard"]
+        lidar_cells = int(np.count_nonzero(sensors.mapper.grid.lidar_seen))
+        guard.moved(np.array([sensors.pose.x, sensors.pose.y]), remaining_m, lidar_cells, cannot_get_nearer=cannot_get_nearer)
+        observation = sensors.observation(camera=True, keep=guard.keeps)
         if not observation[keys.CANDIDATE_MASK].any():
             options = self.trajectory_options.mapping.candidates
             wide = replace(options, search_range_m=float(max(self.world.size_m)))
             observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK] = candidate_viewpoints(
-                sensors.mapper.grid, sensors.pose, wide
+                sensors.mapper.grid, sensors.pose, wide, keep=guard.keeps
             )
-            self._mask_unreachable(observation)
+        world_xy = _to_world(sensors.pose, observation[keys.CANDIDATES][:, :2])
+        guard.flag_current(observation[keys.CANDIDATES], world_xy, observation[keys.CANDIDATE_MASK])
         return observation
-
-    def _mask_unreachable(self, observation: dict[str, np.ndarray]) -> None:
-        unreachable = self._state["unreachable"]
-        if not unreachable:
-            return
-        pose = self._state["sensors"].pose
-        candidates = observation[keys.CANDIDATES]
-        world_xy = np.stack([_to_world(pose, xy) for xy in candidates[:, :2]])
-        distance = np.linalg.norm(world_xy[:, None, :] - np.asarray(unreachable)[None, :, :], axis=-1).min(axis=1)
-        observation[keys.CANDIDATE_MASK] = observation[keys.CANDIDATE_MASK] & (distance > UNREACHABLE_RADIUS_M)
 
     def _plan(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin_m: float = PLAN_MARGIN_M) -> tuple[np.ndarray, bool, bool]:
         """float [P, 2] waypoints toward the goal on the known map (empty: no move
         possible), whether they reach the goal itself, and whether a larger box
         might: the goal is traversable but not reached, and the start's free space
-        reaches the box's edge. (Frontier goals are mostly not traversable, and then
-        no box reaches them: the path leads to the nearest reachable cell in this one.)
+        reaches the box's edge. (Frontier goals are free cells but mostly not in a wholly
+        traversable coarse block, so no box's path reaches them: it leads to the nearest
+        reachable cell, and a larger box may hold a nearer one.)
 
         Straight to the goal where the inflated known map is clear along the
         segment. Else A* on known free cells (obstacles inflated by the robot's
@@ -350,7 +357,7 @@ class ExplorationEnv(gym.Env):
         open_sides = (rows.start > 0, rows.stop < grid.shape[0], cols.start > 0, cols.stop < grid.shape[1])
         confined = _clear_of_sides(component, 2, open_sides)
         reaches = bool(component[coarse_goal])
-        widen = not reaches and bool(coarse[coarse_goal]) and not confined
+        widen = not reaches and bool(traversable[goal]) and not confined  # frontier goals lie on free cells
         if not reaches:
             r, c = np.nonzero(component)
             nearest = int(np.argmin((r - coarse_goal[0]) ** 2 + (c - coarse_goal[1]) ** 2))
@@ -373,6 +380,10 @@ class ExplorationEnv(gym.Env):
             "objects_found": len(state["sensors"].mapper.objects),
             "step": state["step"],
             "time_s": state["time"],
+            "stalls": state["guard"].stalls,
+            "goal_switches": state["guard"].switches,
+            "progress_timeouts": state["guard"].timeouts,
+            "blacklisted": len(state["guard"].blacklist),
         }
 
     def _reachable_cells_in(self, grid) -> np.ndarray:
@@ -447,7 +458,14 @@ def _coarse_centre(cell: tuple | np.ndarray, factor: int, rows: slice, cols: sli
     return (cell[0] + 0.5) * factor - 0.5 + rows.start, (cell[1] + 0.5) * factor - 0.5 + cols.start
 
 
+def _path_length(waypoints: np.ndarray, start: np.ndarray) -> float:
+    """Metres along start → waypoints[0] → … → waypoints[-1] (0 without waypoints)."""
+    points = np.vstack([np.reshape(start, (1, 2)), waypoints])
+    return float(np.hypot(*np.diff(points, axis=0).T).sum())
+
+
 def _to_world(pose: Pose2D, robot_xy: np.ndarray) -> np.ndarray:
-    """float [2]: a robot-frame point in the world frame."""
+    """float [..., 2]: robot-frame points [..., 2] in the world frame."""
     cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
-    return np.array([pose.x + cos * robot_xy[0] - sin * robot_xy[1], pose.y + sin * robot_xy[0] + cos * robot_xy[1]])
+    x, y = robot_xy[..., 0], robot_xy[..., 1]
+    return np.stack([pose.x + cos * x - sin * y, pose.y + sin * x + cos * y], axis=-1)

@@ -43,6 +43,7 @@ _DISTANCE = CANDIDATE_FEATURES.index("distance")
 _BEARING = CANDIDATE_FEATURES.index("bearing")
 _FRONTIER = CANDIDATE_FEATURES.index("frontier_cells")
 _UNSEEN = CANDIDATE_FEATURES.index("unseen_cells")
+_CURRENT_GOAL = CANDIDATE_FEATURES.index("current_goal")
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -120,10 +121,11 @@ class FrontierWeights:
     unseen: float = 0.5  # per log1p(camera-unseen cells)
     distance: float = 0.25  # per metre to the viewpoint
     heading: float = 0.5  # per radian of heading change
+    persistence: float = 2.0  # for the candidate that continues the current goal (``current_goal`` = 1)
 
 
 #: The target policy's weighting: camera coverage first, travel cost hardly counts.
-TARGET_WEIGHTS = FrontierWeights(frontier=0.5, unseen=1.0, distance=0.1, heading=0.1)
+TARGET_WEIGHTS = FrontierWeights(frontier=0.5, unseen=1.0, distance=0.1, heading=0.1, persistence=2.0)
 
 
 class FrontierPolicy(CandidatePolicy):
@@ -131,6 +133,7 @@ class FrontierPolicy(CandidatePolicy):
 
     score_k = w_frontier·log1p(frontier_cells_k) + w_unseen·log1p(unseen_cells_k)
               − w_distance·distance_k − w_heading·|bearing_k|
+              + w_persistence·current_goal_k
 
     π(k) = exp(score_k / T) / Σ_{valid j} exp(score_j / T), and 0 for masked k.
 
@@ -154,6 +157,7 @@ class FrontierPolicy(CandidatePolicy):
             + w.unseen * torch.log1p(candidates[..., _UNSEEN])
             - w.distance * candidates[..., _DISTANCE]
             - w.heading * candidates[..., _BEARING].abs()
+            + w.persistence * candidates[..., _CURRENT_GOAL]
         )
 
     def _probs(self, candidates: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -215,10 +219,12 @@ class TargetPolicy(FrontierPolicy):
 
 
 class NearestFrontierPolicy(CandidatePolicy):
-    """The greedy planner: the nearest valid candidate (ties: the lowest index), with probability 1."""
+    """The greedy planner: the valid candidate that continues the current goal where one does
+    (``current_goal`` = 1), else the nearest (ties: the lowest index), with probability 1."""
 
     def _probs(self, candidates: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         distance = candidates[..., _DISTANCE].masked_fill(~mask, torch.inf)
+        distance = distance.masked_fill(mask & (candidates[..., _CURRENT_GOAL] > 0.5), -torch.inf)
         nearest = torch.argmin(distance, dim=-1, keepdim=True)
         return torch.zeros_like(distance).scatter_(-1, nearest, 1.0)
 

@@ -9,6 +9,7 @@ piece's centroid.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -20,6 +21,9 @@ from opere_rl.keys import NUM_CANDIDATE_FEATURES
 from opere_rl.mapping.grid import OccupancyGrid, true_cells, wrap_angle
 
 _EIGHT_NEIGHBOURS = np.ones((3, 3), dtype=bool)
+
+#: Which viewpoints may be offered: world x [n], y [n] (metres) → bool [n].
+ViewpointFilter = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def frontier_mask(free: np.ndarray, unknown: np.ndarray) -> np.ndarray:
@@ -178,7 +182,11 @@ class CandidateOptions:
 
 
 def candidate_viewpoints(
-    grid: OccupancyGrid, pose: Pose2D, options: CandidateOptions = CandidateOptions(), view: LocalView | None = None
+    grid: OccupancyGrid,
+    pose: Pose2D,
+    options: CandidateOptions = CandidateOptions(),
+    view: LocalView | None = None,
+    keep: ViewpointFilter | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The K candidate viewpoints of the current map, padded with a mask.
 
@@ -186,14 +194,15 @@ def candidate_viewpoints(
     ``search_range_m`` of the robot (a square window, which bounds the cost per
     decision on a large map), largest first (ties: nearest first), at most K.
     ``view`` passes a window already computed around the robot (at least as
-    large), to share it with the map image.
+    large), to share it with the map image. Viewpoints that ``keep`` rules
+    out (e.g. a planner's blacklist) are dropped before the K are chosen.
 
     Returns:
         candidates float32 [K, F] with features in
         :data:`opere_rl.keys.CANDIDATE_FEATURES` order (robot-frame x, y,
         distance, bearing, frontier cells, camera-unseen known cells within
-        ``viewpoint_radius_m``, counted inside the window), zero rows where
-        invalid; mask bool [K].
+        ``viewpoint_radius_m``, counted inside the window; ``current_goal`` 0:
+        the map knows no goal), zero rows where invalid; mask bool [K].
     """
     k = options.num_candidates
     candidates = np.zeros((k, NUM_CANDIDATE_FEATURES), dtype=np.float32)
@@ -210,6 +219,9 @@ def candidate_viewpoints(
         return candidates, mask
     vrows, vcols, sizes = pieces.row, pieces.col, pieces.size.astype(np.float64)
     wx, wy = grid.cell_centres(vrows + rows.start, vcols + cols.start)
+    if keep is not None:
+        kept = keep(wx, wy)
+        vrows, vcols, sizes, wx, wy = vrows[kept], vcols[kept], sizes[kept], wx[kept], wy[kept]
     dx, dy = wx - pose.x, wy - pose.y
     cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
     fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
@@ -219,9 +231,7 @@ def candidate_viewpoints(
     half_width = int(round(options.viewpoint_radius_m / grid.resolution))
     unseen_counts = box_counts(unseen, vrows[chosen], vcols[chosen], half_width)
     n = len(chosen)
-    candidates[:n] = np.stack(
-        [fx[chosen], fy[chosen], distance[chosen], wrap_angle(np.arctan2(fy[chosen], fx[chosen])), sizes[chosen], unseen_counts],
-        axis=1,
-    )
+    features = [fx[chosen], fy[chosen], distance[chosen], wrap_angle(np.arctan2(fy[chosen], fx[chosen])), sizes[chosen], unseen_counts]
+    candidates[:n, : len(features)] = np.stack(features, axis=1)
     mask[:n] = True
     return candidates, mask
