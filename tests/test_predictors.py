@@ -239,6 +239,13 @@ def test_a_time_left_key_is_used_where_named():
         with_key.predict(test.exclude("time_left"))
 
 
+def test_the_package_exports_the_predictors():
+    import opere_rl
+
+    assert (opere_rl.TimeOnlyPredictor, opere_rl.CoverageOnlyPredictor, opere_rl.fit_baselines) == (
+        TimeOnlyPredictor, CoverageOnlyPredictor, fit_baselines)
+
+
 def test_fits_are_deterministic():
     data = trajectories([15, 12, 18], seed=13)
     first, second = fit_baselines(data), fit_baselines(data.clone())
