@@ -171,9 +171,13 @@ def plot_selection(selection: Selection, path: str | Path) -> Path:
 
     methods = list(selection.estimates)
     names = list(next(iter(selection.estimates.values())))
-    fig, axes = plt.subplots(1, len(methods), figsize=(3.2 * len(methods), 3.2), sharey=True, squeeze=False)
+    cols = min(5, len(methods))
+    rows = math.ceil(len(methods) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), sharey=True, squeeze=False)
     x = np.arange(len(names))
-    for ax, m in zip(axes[0], methods):
+    for ax in axes.flat[len(methods) :]:
+        ax.set_visible(False)
+    for ax, m in zip(axes.flat, methods):
         res = [selection.estimates[m][n] for n in names]
         values = np.array([r.value for r in res])
         err = np.array([[r.value - r.ci_low for r in res], [r.ci_high - r.value for r in res]])
@@ -185,7 +189,8 @@ def plot_selection(selection: Selection, path: str | Path) -> Path:
             title += f"  (ρ={selection.metrics[m]['spearman'].value:.2f})"
         ax.set_title(title)
         ax.set_xticks(x, names, rotation=45, ha="right")
-    axes[0][0].set_ylabel("policy value")
+    for row in axes:
+        row[0].set_ylabel("policy value")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
