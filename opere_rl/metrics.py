@@ -1,10 +1,13 @@
-"""Evaluation metrics: NRMSE and R² of predicted against true values, decision regret, coverage.
+"""Evaluation metrics: NRMSE and R² of predicted against true values, decision regret, coverage,
+and bootstrap intervals over seeds and episodes.
 
-Every function takes tensors, numpy arrays or sequences and returns a float.
+Every metric takes tensors, numpy arrays or sequences and returns a float.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -100,3 +103,45 @@ def _pair(first: ArrayLike, second: ArrayLike, dtype: torch.dtype = torch.float6
     if first.numel() == 0:
         raise ValueError("no values")
     return first.reshape(-1).to(dtype), second.reshape(-1).to(dtype)
+
+
+def bootstrap_interval(
+    groups: list[list],
+    statistic: Callable[[list], float | None],
+    *,
+    confidence: float = 0.95,
+    resamples: int = 1000,
+    seed: int = 0,
+) -> list[float] | None:
+    """The percentile bootstrap interval [lo, hi] of the mean over groups of a per-group statistic.
+
+    Two-level resampling, as for results over seeds and the test episodes
+    within each: draw len(groups) groups with replacement, then within each
+    drawn group its units (e.g. episodes) with replacement, apply ``statistic``
+    to each drawn group's units and average over the groups. Groups whose
+    statistic is None (undefined on a resample, e.g. R² on constant values)
+    are left out of that resample's mean. None when no resample gives a value.
+
+    Args:
+        groups: per group (seed), its units; a unit is anything ``statistic`` takes a list of.
+        statistic: units → a number (or None).
+    """
+    rng = np.random.default_rng(seed)
+    groups = [list(g) for g in groups if len(g)]
+    if not groups:
+        return None
+    estimates = []
+    for _ in range(resamples):
+        values = []
+        for g in rng.integers(len(groups), size=len(groups)):
+            units = groups[g]
+            value = statistic([units[i] for i in rng.integers(len(units), size=len(units))])
+            if value is not None and math.isfinite(value):
+                values.append(value)
+        if values:
+            estimates.append(float(np.mean(values)))
+    if not estimates:
+        return None
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(estimates, [tail, 100.0 - tail])
+    return [float(low), float(high)]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from opere_rl.metrics import coverage_fraction, decision_regret, nrmse, r2_score, value_regret
+from opere_rl.metrics import bootstrap_interval, coverage_fraction, decision_regret, nrmse, r2_score, value_regret
 
 
 def test_perfect_prediction() -> None:
@@ -63,3 +63,25 @@ def test_coverage_fraction() -> None:
     assert coverage_fraction(30, 120) == 0.25
     with pytest.raises(ValueError, match="no reachable"):
         coverage_fraction(0, 0)
+
+
+def test_bootstrap_interval_over_two_single_unit_groups_spans_both():
+    """Two groups of one unit each: a resample's mean is a, (a+b)/2 or b with chances 1/4, 1/2, 1/4,
+    so the 2.5 % and 97.5 % percentiles are a and b exactly."""
+    assert bootstrap_interval([[1.0], [3.0]], lambda units: units[0], seed=1) == [1.0, 3.0]
+    assert bootstrap_interval([[2.0, 2.0], [2.0]], lambda units: float(np.mean(units))) == [2.0, 2.0]
+
+
+def test_bootstrap_interval_of_a_mean_matches_the_normal_approximation():
+    units = np.random.default_rng(0).normal(10.0, 2.0, size=400).tolist()
+    low, high = bootstrap_interval([units], lambda u: float(np.mean(u)), resamples=2000, seed=3)
+    half = 1.96 * np.std(units, ddof=1) / np.sqrt(len(units))
+    assert (high - low) / 2 == pytest.approx(half, rel=0.1)
+    assert (low + high) / 2 == pytest.approx(np.mean(units), abs=0.05)
+
+
+def test_bootstrap_interval_leaves_out_undefined_statistics():
+    assert bootstrap_interval([[1.0, 2.0]], lambda u: None) is None
+    assert bootstrap_interval([], lambda u: 1.0) is None
+    # A group whose statistic is undefined on every draw does not drag the others' mean.
+    assert bootstrap_interval([[5.0], ["x"]], lambda u: u[0] if u[0] != "x" else None) == [5.0, 5.0]
