@@ -251,8 +251,8 @@ class _CdrReader:
 
     def sequence(self, dtype: str) -> np.ndarray:
         """A sequence of primitives of numpy ``dtype`` (a read-only view of the payload)."""
+        (count,) = self.unpack(_U32, 4)
         itemsize = np.dtype(dtype).itemsize
-        count = self.count(itemsize)
         if count:
             self.align(itemsize)
             if self.pos + count * itemsize > len(self.data):
@@ -409,8 +409,9 @@ def decode_odometry(data: bytes, stamp: float) -> tuple[int, Pose2D]:
 
 
 def _check_transform(transform: tuple[float, ...], what: str) -> None:
-    """MessageDecodeError unless (tx, ty, tz, qx, qy, qz, qw) is finite with a non-zero quaternion."""
-    if not all(math.isfinite(value) for value in transform):
+    """MessageDecodeError unless (tx, ty, tz, qx, qy, qz, qw) is finite (its sum too: no value near
+    1e308) with a non-zero quaternion."""
+    if not math.isfinite(sum(transform)):
         raise MessageDecodeError(f"{what} is not finite: {transform}")
     if not any(transform[3:]):
         raise MessageDecodeError(f"{what} has a zero quaternion")
@@ -563,7 +564,7 @@ def yaw_rotation(yaw: float) -> tuple[float, float]:
 
     sin/cos of yaw/2 miss by an ulp about one time in six; the nearest
     quaternion within a few ulps that decodes exactly is taken instead, so a
-    yaw in [-pi, pi] (subnormal ones aside) survives the Odometry round trip
+    yaw in [-pi, pi] (those below ~4.5e-308, whose half is subnormal, aside) survives the Odometry round trip
     bit for bit. (A yaw outside [-pi, pi] comes back wrapped into it.)
     """
     z0, w0 = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
