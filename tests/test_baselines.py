@@ -320,3 +320,25 @@ def test_neural_dice_needs_a_budget() -> None:
     mdp, (behaviour, target) = MDPS["chain"], POLICIES["chain"]
     with pytest.raises(ValueError, match="neural=NeuralTraining"):
         estimate(sample_episodes(mdp, behaviour, 10, 0), target_module(mdp, target), method="bestdice", gamma=0.9)
+
+
+def test_fqe_and_bc_honour_the_loss_mask_and_need_no_candidate_mask() -> None:
+    """("collector", "mask") drops steps from the loss; without candidate_mask every candidate counts."""
+    td = transitions()
+    keep = torch.tensor([True, True, False, True, False, True])
+    fqe = FQELoss(q_network(), gamma=0.9)
+    masked = td.clone()
+    masked["collector", "mask"] = keep
+    masked["next", "reward"][~keep] = float("nan")
+    torch.testing.assert_close(fqe(masked)["loss_qvalue"], fqe(td[keep].clone())["loss_qvalue"])
+    unmasked = td.clone()
+    del unmasked["next", "candidate_mask"]
+    all_valid = td.clone()
+    all_valid["next", "candidate_mask"] = torch.ones_like(td["next", "candidate_mask"])
+    torch.testing.assert_close(fqe(unmasked)["loss_qvalue"], fqe(all_valid)["loss_qvalue"])
+
+    policy = TensorDictModule(nn.Linear(3, K), in_keys=["observation"], out_keys=["logits"])
+    bc = BehaviourCloningLoss(policy)
+    with_mask = td.select("observation", "action")
+    with_mask["collector", "mask"] = keep
+    torch.testing.assert_close(bc(with_mask)["loss_bc"], bc(td.select("observation", "action")[keep])["loss_bc"])

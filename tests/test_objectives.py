@@ -165,3 +165,17 @@ def test_td0_targets_from_given_next_values() -> None:
     targets = loss.targets(td, next_values=given)
     torch.testing.assert_close(targets, hand_targets(td, given.detach(), 0.9))
     assert not targets.requires_grad
+
+
+@pytest.mark.parametrize("make", [lambda net: MCValueLoss(net), lambda net: TD0ValueLoss(net, gamma=0.9)])
+def test_loss_mask_is_honoured(make) -> None:
+    """A SliceSampler-style ("collector", "mask"): the loss over the kept steps, whatever the masked ones hold."""
+    net = ensemble()
+    td = batch()
+    mask = torch.tensor([True, False, True, True, False, True])
+    kept = make(net)(td[mask].clone())["loss_value"]
+    masked = td.clone()
+    masked["mc_return"][~mask] = float("nan")  # garbage where masked
+    masked["next", "reward"][~mask] = float("nan")
+    masked["collector", "mask"] = mask
+    torch.testing.assert_close(make(net)(masked)["loss_value"], kept)

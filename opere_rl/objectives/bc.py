@@ -77,7 +77,7 @@ class BehaviourCloningLoss(InKeysFromTensorKeys, LossModule):
         logits = run_functional(self.policy_network, self.policy_network_params, tensordict).get(keys.logits)
         log_probs = masked_log_probs(logits, tensordict.get(keys.candidate_mask, default=None))
         action = tensordict.get(keys.action).unsqueeze(-1)
-        loss = self._reduce_loss(-log_probs.gather(-1, action).squeeze(-1))
+        loss = self._reduce_loss(-log_probs.gather(-1, action).squeeze(-1), tensordict)
         accuracy = (log_probs.detach().argmax(-1, keepdim=True) == action).float().mean()
         return TensorDict(loss_bc=loss, accuracy=accuracy)
 

@@ -159,11 +159,14 @@ class DICELoss(InKeysFromTensorKeys, LossModule):
         lam = self.lagrange
         residual = self.alpha_r * reward + discount * next_value - nu_taken - self.alpha_lambda * lam.detach() * normaliser
 
-        loss_nu = initial_term + (zeta.detach() * residual).mean() + self.alpha_q * nu_taken.square().mean() / 2
-        loss_zeta = -(zeta * residual.detach()).mean() + self.alpha_zeta * zeta.square().mean() / 2
-        zeta_mass = (zeta.detach() * normaliser).mean()
+        def mean(x: torch.Tensor) -> torch.Tensor:  # over the steps LossModule's mask keeps
+            return self._reduce_loss(x, tensordict, reduction="mean")
+
+        loss_nu = initial_term + mean(zeta.detach() * residual) + self.alpha_q * mean(nu_taken.square()) / 2
+        loss_zeta = -mean(zeta * residual.detach()) + self.alpha_zeta * mean(zeta.square()) / 2
+        zeta_mass = mean(zeta.detach() * normaliser)
         loss_lambda = self.alpha_lambda * lam * (1.0 - zeta_mass)
-        value = (zeta.detach() * reward).mean()
+        value = mean(zeta.detach() * reward)
         if self.alpha_lambda > 0:
             value = value / zeta_mass
         return TensorDict(loss_nu=loss_nu, loss_zeta=loss_zeta, loss_lambda=loss_lambda, value_estimate=value, normaliser=zeta_mass)

@@ -164,5 +164,5 @@ class FQELoss(InKeysFromTensorKeys, LossModule):
         targets = self.targets(tensordict)
         q = run_functional(self.q_network, self.q_network_params, tensordict).get(self.tensor_keys.action_value)
         q_taken = q.gather(-1, tensordict.get(self.tensor_keys.action).unsqueeze(-1))
-        loss = self._reduce_loss(distance_loss(q_taken, targets, self.loss_function).squeeze(-1))
+        loss = self._reduce_loss(distance_loss(q_taken, targets, self.loss_function).squeeze(-1), tensordict)
         return TensorDict(loss_qvalue=loss, td_error=(targets - q_taken.detach()).abs().mean())

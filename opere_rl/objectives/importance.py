@@ -133,7 +133,7 @@ class ISValueLoss(_ValueLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         targets = self.targets(tensordict)
         members = self._values(tensordict)
-        loss = self._regression(members, targets.unsqueeze(-2).expand_as(members))
+        loss = self._regression(members, targets.unsqueeze(-2).expand_as(members), tensordict)
         estimate = members.detach().min(dim=-2).values
         return TensorDict(
             loss_value=loss,

@@ -58,10 +58,11 @@ class _ValueLoss(InKeysFromTensorKeys, LossModule):
             out = self.value_network(tensordict.copy())
         return _member_values(out, self.tensor_keys.value, self.tensor_keys.value_members)
 
-    def _regression(self, members: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """Per-member distance to ``targets`` (both ``[..., E, 1]``), mean over members, then reduced."""
+    def _regression(self, members: torch.Tensor, targets: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """Per-member distance to ``targets`` (both ``[..., E, 1]``), mean over members, then reduced
+        (over the steps LossModule's mask keeps, e.g. a SliceSampler's ``("collector", "mask")``)."""
         loss = distance_loss(members, targets, self.loss_function).mean(dim=-2)
-        return self._reduce_loss(loss)
+        return self._reduce_loss(loss, tensordict)
 
 
 class MCValueLoss(_ValueLoss):
@@ -106,7 +107,7 @@ class MCValueLoss(_ValueLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         members = self._values(tensordict)
         mc_return = tensordict.get(self.tensor_keys.mc_return).unsqueeze(-2).expand_as(members)
-        loss = self._regression(members, mc_return)
+        loss = self._regression(members, mc_return, tensordict)
         estimate = members.detach().min(dim=-2).values
         return TensorDict(
             loss_value=loss,
@@ -206,5 +207,5 @@ class TD0ValueLoss(_ValueLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         targets = self.targets(tensordict)
         members = self._values(tensordict)
-        loss = self._regression(members, targets)
+        loss = self._regression(members, targets, tensordict)
         return TensorDict(loss_value=loss, td_error=(targets - members.detach()).abs().mean())
