@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives.utils import distance_loss
 from tqdm import tqdm
 
 from opere_rl.keys import NEXT
@@ -245,7 +246,8 @@ class OnlineTDAdapter:
     def _fused_loss(self, transition: TensorDictBase, members: torch.Tensor) -> torch.Tensor:
         """The TD(0) loss of the transition from the fused pass's member values (V(s') detached)."""
         targets = self.loss.targets(transition, next_values=members[1:])
-        return self.loss._regression(members[:1], targets)
+        # the loss's regression on one transition: mean over members (any batch reduction of one step is itself)
+        return distance_loss(members[:1], targets, self.loss.loss_function).mean()
 
     def _update(self, transition: TensorDictBase, members: torch.Tensor | None = None) -> None:
         self._zero_grads()
