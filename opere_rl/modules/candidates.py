@@ -43,6 +43,14 @@ class CandidateScoreNet(nn.Module):
         hidden: width of the MLP's two hidden layers.
         inputs: names of the image inputs.
         candidate_features: F.
+
+    Examples:
+        >>> import torch
+        >>> from opere_rl.keys import NUM_CANDIDATE_FEATURES as F
+        >>> net = CandidateScoreNet()
+        >>> images = lambda: torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+        >>> net(images(), images(), torch.randn(4, 7, F)).shape  # 7 candidates of F features
+        torch.Size([4, 7])
     """
 
     def __init__(
@@ -84,6 +92,17 @@ def candidate_score_module(
     candidates_key: NestedKey = CANDIDATES,
     **net_kwargs,
 ) -> TensorDictModule:
-    """A :class:`CandidateScoreNet` as a TensorDict module reading ``(*inputs, candidates_key)`` and writing ``out_key`` ``[..., K]``."""
+    """A :class:`CandidateScoreNet` as a TensorDict module reading ``(*inputs, candidates_key)`` and writing ``out_key`` ``[..., K]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from opere_rl.keys import NUM_CANDIDATE_FEATURES as F
+        >>> q = candidate_score_module("action_value", inputs=("map_image",))
+        >>> td = TensorDict(map_image=torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8),
+        ...     candidates=torch.randn(4, 7, F), batch_size=[4])
+        >>> q(td)["action_value"].shape
+        torch.Size([4, 7])
+    """
     net = CandidateScoreNet(inputs=inputs, **net_kwargs)
     return TensorDictModule(net, in_keys=[*inputs, candidates_key], out_keys=[out_key])

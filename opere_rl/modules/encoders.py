@@ -56,6 +56,12 @@ class MobileNetV3SmallEncoder(nn.Module):
     the default (contiguous) memory format: ``channels_last`` measured no
     faster on CPU (``benchmarks/bench_value.py``) and cannot run under
     ``torch.vmap``, which TorchRL's value estimators apply to the value network.
+
+    Examples:
+        >>> import torch
+        >>> encoder = MobileNetV3SmallEncoder()
+        >>> encoder(torch.randint(0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8)).shape
+        torch.Size([2, 3, 576])
     """
 
     out_features = ENCODER_FEATURES["mobilenet_v3_small"]

@@ -84,6 +84,13 @@ class DualEncoderValueNet(nn.Module):
             file; loaded into every encoder.
         hidden: width of the MLP's hidden layer.
         inputs: names of the image inputs (a subset such as ``("map_image",)`` works).
+
+    Examples:
+        >>> import torch
+        >>> net = DualEncoderValueNet()
+        >>> images = lambda: torch.randint(0, 256, (2, 5, 3, 32, 32), dtype=torch.uint8)
+        >>> net(images(), images()).shape  # any batch shape
+        torch.Size([2, 5, 1])
     """
 
     def __init__(
@@ -128,6 +135,13 @@ class OutputScale(nn.Module):
     level; setting ``shift`` and ``scale`` to the targets' mean and std
     (:meth:`set`, buffers saved with the weights) lets the head learn a
     standardised target instead. Identity by default.
+
+    Examples:
+        >>> import torch
+        >>> scale = OutputScale()
+        >>> scale.set(shift=10.0, scale=2.0)
+        >>> scale(torch.tensor([0.0, 1.0]))
+        tensor([10., 12.])
     """
 
     def __init__(self):

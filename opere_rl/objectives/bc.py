@@ -44,6 +44,20 @@ class BehaviourCloningLoss(InKeysFromTensorKeys, LossModule):
     Args:
         policy_network: writes ``logits`` ``[..., K]``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> policy = TensorDictModule(nn.Linear(3, 4), in_keys=["observation"], out_keys=["logits"])
+        >>> mask = torch.tensor([[True, True, False, True]]).expand(6, 4)
+        >>> batch = TensorDict(observation=torch.randn(6, 3), action=torch.tensor([0, 1, 3, 3, 1, 0]),
+        ...     candidate_mask=mask, batch_size=[6])
+        >>> out = BehaviourCloningLoss(policy)(batch)
+        >>> out["loss_bc"].backward()
+        >>> bool(out["loss_bc"] > 0)
+        True
     """
 
     @dataclass

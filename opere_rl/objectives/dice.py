@@ -72,6 +72,25 @@ class DICELoss(InKeysFromTensorKeys, LossModule):
         gamma: discount.
         alpha_q, alpha_zeta, alpha_r, alpha_lambda: α_Q, α_ζ, α_R, α_λ.
         positive_zeta: ζ = (network output)².
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> nu = TensorDictModule(nn.Linear(3, 2), in_keys=["observation"], out_keys=["nu"])
+        >>> zeta = TensorDictModule(nn.Linear(3, 2), in_keys=["observation"], out_keys=["zeta"])
+        >>> probs = TensorDict(action_probs=torch.full((4, 2), 0.5), batch_size=[4])
+        >>> flags = torch.zeros(4, 1, dtype=torch.bool)
+        >>> batch = TensorDict(observation=torch.randn(4, 3), action=torch.tensor([0, 1, 1, 0]),
+        ...     step=torch.tensor([0, 1, 0, 1]), target=probs,
+        ...     next=TensorDict(observation=torch.randn(4, 3), reward=torch.ones(4, 1), done=flags, terminated=flags,
+        ...         target=probs.clone(), batch_size=[4]), batch_size=[4])
+        >>> loss = DICELoss(nu, zeta, gamma=0.9)
+        >>> out = loss(batch)
+        >>> (out["loss_nu"] + out["loss_zeta"] + out["loss_lambda"]).backward()
+        >>> sorted(out.keys())
+        ['loss_lambda', 'loss_nu', 'loss_zeta', 'normaliser', 'value_estimate']
     """
 
     @dataclass

@@ -81,6 +81,23 @@ class FQELoss(InKeysFromTensorKeys, LossModule):
             calls instead of soft updates.
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> q = TensorDictModule(nn.Linear(3, 2), in_keys=["observation"], out_keys=["action_value"])
+        >>> flags = torch.zeros(4, 1, dtype=torch.bool)
+        >>> batch = TensorDict(observation=torch.randn(4, 3), action=torch.tensor([0, 1, 1, 0]),
+        ...     next=TensorDict(observation=torch.randn(4, 3), reward=torch.ones(4, 1), done=flags, terminated=flags,
+        ...         target=TensorDict(action_probs=torch.full((4, 2), 0.5), batch_size=[4]), batch_size=[4]),
+        ...     batch_size=[4])
+        >>> loss = FQELoss(q, gamma=0.9)
+        >>> out = loss(batch)
+        >>> out["loss_qvalue"].backward()
+        >>> sorted(out.keys())
+        ['loss_qvalue', 'td_error']
     """
 
     @dataclass

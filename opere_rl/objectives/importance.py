@@ -74,6 +74,22 @@ class ISValueLoss(_ValueLoss):
         per_decision: per-decision (default) or trajectory-wise returns.
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Examples:
+        >>> import math
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from opere_rl.modules import MinEnsembleValue
+        >>> value = MinEnsembleValue(nn.Linear(3, 1), num_members=2, in_keys=["observation"], seed=0)
+        >>> n = 4  # two episodes of two steps, uniform behaviour over 2 actions
+        >>> batch = TensorDict(observation=torch.randn(n, 3), action=torch.tensor([0, 1, 1, 0]),
+        ...     action_log_prob=torch.full((n,), math.log(0.5)), episode=torch.tensor([0, 0, 1, 1]),
+        ...     target=TensorDict(action_probs=torch.tensor([[0.8, 0.2]]).expand(n, 2), batch_size=[n]),
+        ...     next=TensorDict(reward=torch.ones(n, 1), batch_size=[n]), batch_size=[n])
+        >>> out = ISValueLoss(value, gamma=1.0)(batch)
+        >>> round(out["ratio_mean"].item(), 4)  # (1.6 + 0.4 + 0.4 + 1.6) / 4
+        1.0
     """
 
     @dataclass

@@ -77,6 +77,18 @@ class MCValueLoss(_ValueLoss):
         value_network: writes ``state_value`` (and ``state_value_members``).
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue
+        >>> value = MinEnsembleValue(lambda: DualEncoderValueNet(hidden=16), num_members=2)
+        >>> images = lambda: torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+        >>> batch = TensorDict(pixels=images(), map_image=images(), mc_return=torch.randn(4, 1), batch_size=[4])
+        >>> out = MCValueLoss(value)(batch)
+        >>> out["loss_value"].backward()
+        >>> sorted(out.keys())
+        ['loss_value', 'mc_error', 'value_std']
     """
 
     @dataclass
@@ -136,6 +148,22 @@ class TD0ValueLoss(_ValueLoss):
         gamma: discount.
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from opere_rl.modules import MinEnsembleValue
+        >>> value = MinEnsembleValue(nn.Linear(3, 1), num_members=2, in_keys=["observation"], seed=0)
+        >>> flags = torch.zeros(5, 1, dtype=torch.bool)
+        >>> batch = TensorDict(observation=torch.randn(5, 3), next=TensorDict(observation=torch.randn(5, 3),
+        ...     gain=torch.ones(5, 1), done=flags, terminated=flags, batch_size=[5]), batch_size=[5])
+        >>> loss = TD0ValueLoss(value, gamma=0.9)
+        >>> loss.set_keys(reward="gain")  # the data's own key names
+        >>> out = loss(batch)
+        >>> out["loss_value"].backward()
+        >>> loss.targets(batch).shape  # r + γ V_e(s') per member
+        torch.Size([5, 2, 1])
     """
 
     @dataclass

@@ -140,6 +140,20 @@ def estimate(
     tabular estimators are refitted on each.
     The policy and ``q_function`` run on the data's device; the estimators run
     on the CPU in float64.
+
+    Examples:
+        >>> import math
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> g = torch.Generator().manual_seed(0)
+        >>> n = 2000  # one-step episodes of a 2-armed bandit (means 0 and 1), uniform behaviour
+        >>> action = torch.randint(0, 2, (n,), generator=g)
+        >>> data = TensorDict({"action": action, "action_log_prob": torch.full((n,), math.log(0.5)),
+        ...     "episode": torch.arange(n), "next": {"reward": action.float().unsqueeze(-1)}}, [n])
+        >>> target = lambda td: td.set(("target", "action_probs"), torch.tensor([[0.2, 0.8]]).expand(td.shape[0], 2))
+        >>> result = estimate(data, target, method="wis", gamma=1.0)
+        >>> round(result.value, 1), result.ci_low < 0.8 < result.ci_high, result.n_episodes
+        (0.8, True, 2000)
     """
     _check_arguments(method, gamma, tabular, n_bootstrap, confidence, neural)
     data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next)
