@@ -16,6 +16,11 @@ Measures, in one run:
   (an ablation), all timed round-robin in the same run, with ratios to the
   baseline; then the optimised step alone in a fresh process holding only
   that model, as a robot runs it (the figure for the latency targets).
+- online under load: p50/p99 of the adapter's step at 64 px, with no
+  co-tenant started and with 2 busy-loop processes keeping both cores busy
+  (a robot's SLAM and planner), the caller at torch's default threads: the
+  adapter on its own 1 thread (its default) against the adapter on the
+  caller's threads (``threads=None``), each in a fresh process.
 - the thread count matters most on a shared machine: with a co-tenant busy,
   libgomp's spin-waiting makes 2 threads many times slower than 1
   (``OMP_WAIT_POLICY=PASSIVE``, set before Python starts, avoids the collapse).
@@ -31,7 +36,7 @@ Measures, in one run:
 Prints a summary and writes JSON (``--out``) with the machine description
 (platform, CPU count, torch version, thread counts, load average).
 
-    python benchmarks/bench_value.py [--out FILE.json] [--quick] [--compile]
+    python benchmarks/bench_value.py [--out FILE.json] [--quick] [--compile] [--under-load-only]
 """
 
 from __future__ import annotations
@@ -216,7 +221,7 @@ def online_configs(px: int) -> dict[str, tuple[int, dict, str]]:
 def make_adapter(px: int, kwargs: dict, vectorize: str, compile_members: bool = False) -> OnlineTDAdapter:
     torch.manual_seed(0)
     offline = MinEnsembleValue(DualEncoderValueNet(), num_members=2, seed=0)
-    adapter = OnlineTDAdapter(offline, lr=1e-4, **kwargs)
+    adapter = OnlineTDAdapter(offline, lr=1e-4, **{"threads": None, **kwargs})  # threads as the timing loop sets them
     adapter.module.vectorize = vectorize
     if compile_members:
         for member in adapter.module.members:
@@ -287,6 +292,48 @@ def bench_online_alone(sizes: dict[int, int]) -> list[dict]:
         row = latency_row(px, "optimised, alone in a fresh process", 1, ts, None)
         rows.append(row)
         print(f"online {px:3d}px optimised alone        p50 {row['p50_ms']:6.1f} ms  p99 {row['p99_ms']:6.1f} ms  n={len(ts)}")
+    return rows
+
+
+def _busy() -> None:
+    """A co-tenant that keeps one core busy (a robot's SLAM or planner)."""
+    while True:
+        pass
+
+
+def _under_load_latencies(px: int, steps: int, budget_s: float, threads: int | None) -> list[float]:
+    """Seconds of each step of one adapter (``threads``: its own thread count, or ``None``: the caller's) in
+    this fresh process, the caller at torch's default threads."""
+    adapter, step = make_adapter(px, {"threads": threads}, "loop"), transition(px)
+    return round_robin({"step": (DEFAULT_THREADS, lambda: adapter.step(step))}, steps, warmup=3, budget_s=budget_s)["step"]
+
+
+def bench_online_under_load(px: int, steps: int, budget_s: float, busy: int = 2) -> list[dict]:
+    """The online step (p50/p99) with no co-tenant started and with ``busy`` busy-loop processes: the
+    adapter on its own 1 thread (its default) against the adapter on the caller's threads (torch's
+    default), each in a fresh process of its own (a 2-thread process's spinning OpenMP workers would
+    slow whatever runs beside it; a 2-thread step under load is slow: ``budget_s`` bounds it, at least 3 steps)."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    rows = []
+    for load in (0, busy):
+        hogs = [context.Process(target=_busy, daemon=True) for _ in range(load)]
+        for hog in hogs:
+            hog.start()
+        try:
+            for name, threads in (("adapter's own 1 thread", 1), (f"caller's {DEFAULT_THREADS} threads", None)):
+                load_before = os.getloadavg()[0]
+                with context.Pool(1) as pool:
+                    ts = pool.apply(_under_load_latencies, (px, steps, budget_s, threads))
+                row = {**latency_row(px, name, threads or DEFAULT_THREADS, ts, None), "busy_processes": load,
+                       "load_average_1min_before": load_before}
+                rows.append(row)
+                print(f"online {px:3d}px {load} busy, {name:24s} p50 {row['p50_ms']:7.1f} ms  p99 {row['p99_ms']:7.1f} ms  n={len(ts)}")
+        finally:
+            for hog in hogs:
+                hog.kill()
+                hog.join()
     return rows
 
 
@@ -393,6 +440,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch", type=int, default=32, help="training batch size (default 32)")
     parser.add_argument("--train-threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile'd members (slow to compile)")
+    parser.add_argument("--under-load-only", action="store_true", help="only the online step alone and under load (64 px)")
     args = parser.parse_args(argv)
 
     if args.quick:
@@ -401,11 +449,14 @@ def main(argv: list[str] | None = None) -> dict:
         train_sizes, online_sizes, budget = {64: 6, 128: 4, 224: 2}, {64: 60, 128: 40}, 25.0
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.perf_counter()
-    result["training"] = bench_training(train_sizes, args.batch, args.train_threads, budget)
-    result["online"] = bench_online(online_sizes, budget)
-    result["online_alone"] = bench_online_alone({px: 2 * steps for px, steps in online_sizes.items()})
-    result["fast_paths"] = bench_fast_paths(64, 2 if args.quick else 8, args.batch, budget)
-    if args.compile:
+    if not args.under_load_only:
+        result["training"] = bench_training(train_sizes, args.batch, args.train_threads, budget)
+        result["online"] = bench_online(online_sizes, budget)
+        result["online_alone"] = bench_online_alone({px: 2 * steps for px, steps in online_sizes.items()})
+    result["online_under_load"] = bench_online_under_load(64, 2 * online_sizes[64], budget)
+    if not args.under_load_only:
+        result["fast_paths"] = bench_fast_paths(64, 2 if args.quick else 8, args.batch, budget)
+    if args.compile and not args.under_load_only:
         result["compile"] = bench_compile({64: 20} if not args.quick else {64: 5})
     result["machine"]["load_average_1min_at_end"] = os.getloadavg()[0]
     result["seconds"] = time.perf_counter() - t0
