@@ -28,6 +28,7 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from opere_rl.errors import OpereError
+from opere_rl.keys import NUM_CANDIDATE_FEATURES
 from opere_rl.io import ros2_msgs
 from opere_rl.io.mcap import (
     DEFAULT_TOPICS,
@@ -176,7 +177,7 @@ def every_type_stream() -> list:
         CameraFrame(T0 + 0.15, image, "camera"),
         OccupancyMap(T0 + 0.2, f32(0.05), (-12.5, 3.25), grid, "map"),
         Decision(T0 + 0.25, candidates, np.array([True, False, True]), 2, np.array([0.25, np.nan, 0.75], np.float32)),
-        Decision(T0 + 0.3, np.zeros((0, 6), np.float32), np.zeros(0, bool), 0),
+        Decision(T0 + 0.3, np.zeros((0, NUM_CANDIDATE_FEATURES), np.float32), np.zeros(0, bool), 0),
         Detections(T0 + 0.35, (Detection(4, "survivor", 1.5, -2.0), Detection(9))),
         Detections(T0 + 0.4),
         scan(T0 + 0.45, seed=2),
@@ -325,7 +326,7 @@ def test_every_type_round_trips_exactly(tmp_path):
     }
     read = list(iter_sensor_stream(path))
     assert same_list(read, stream)
-    assert read[6].candidates.shape == (0, 6)
+    assert read[6].candidates.shape == (0, NUM_CANDIDATE_FEATURES)
     assert np.isnan(read[7].objects[1].x)
 
 
