@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import subprocess
 import sys
@@ -24,7 +25,7 @@ import zstandard
 from opere_rl.errors import OpereError
 from opere_rl.io import ros2_msgs
 from opere_rl.io.mcap import TopicMap, iter_sensor_stream, list_topics
-from opere_rl.io.stream import LaserScan, Pose2D
+from opere_rl.io.stream import CameraFrame, LaserScan, PointCloud, Pose2D
 from tests.memory import HAS_PROC, NEEDS_PROC, RSS_MB_SOURCE
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -297,7 +298,7 @@ def test_hostile_file_is_a_clear_error_in_bounded_memory_and_time(measured, case
     error, growth, seconds, _, path = measured[case]
     assert error is not None, "read without an error"
     assert error.startswith(path) and "\n" not in error
-    assert __import__("re").search(CASES[case][2], error), error
+    assert re.search(CASES[case][2], error), error
     assert growth < GROWTH_LIMIT_MB
     assert seconds < SECONDS_LIMIT
 
@@ -383,7 +384,7 @@ def compressed(image: bytes) -> bytes:
 
 
 def raw_image(height: int, width: int, data: bytes) -> bytes:
-    payload = bytearray(ros2_msgs.encode_image(__import__("opere_rl.io.stream", fromlist=["x"]).CameraFrame(0.0, np.zeros((2, 2, 3), np.uint8)), 0))
+    payload = bytearray(ros2_msgs.encode_image(CameraFrame(0.0, np.zeros((2, 2, 3), np.uint8)), 0))
     # header (stamp 8, frame "camera": 4 + 7, pad 1) -> height, width at byte 4 + 20
     struct.pack_into("<II", payload, 24, height, width)
     return bytes(payload[: len(payload) - 4 - 12]) + struct.pack("<I", len(data)) + data
@@ -397,8 +398,6 @@ def laser(ranges: int, angle_increment: float = 0.01, data_floats: int | None = 
 
 
 def cloud(points: int, *, point_step: int = 12, row_step: int | None = None, x_offset: int = 0, extra: int = 0) -> bytes:
-    from opere_rl.io.stream import PointCloud
-
     payload = bytearray(ros2_msgs.encode_point_cloud(PointCloud(0.0, np.ones((points, 3), np.float32)), 0))
     # header (stamp 8, frame "lidar": 4 + 6, pad 2) = 20, height/width 8, field count 4, field "x": 4+2+(pad 2) -> offset
     struct.pack_into("<I", payload, 4 + 20 + 8 + 4 + 8, x_offset)
