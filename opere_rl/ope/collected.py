@@ -54,7 +54,9 @@ def time_ordered(data: TensorDictBase | ReplayBuffer) -> tuple[TensorDictBase, b
         written = _write_count(data)
         wrapped = written > n
         start = written % n if wrapped else 0
-        data = data.storage[:][torch.arange(start, start + n) % n] if n else data.storage[:]
+        data = data.storage[:]
+        if start:
+            data = data[torch.arange(start, start + n) % n]
     if "time" in (data.names or []) and data.names.index("time") != data.ndim - 1:
         order = [d for d in range(data.ndim) if d != data.names.index("time")] + [data.names.index("time")]
         data = data.permute(*order)
