@@ -348,7 +348,7 @@ def test_keys_are_configurable() -> None:
     data.rename_key_(("next", "observation"), ("next", "cell"))
     data.rename_key_(("next", "reward"), ("next", "gain"))
     policy = TensorDictModule(target_module(mdp, target).module, in_keys=["cell"], out_keys=[("target", "action_probs")])
-    keys = OPEKeys(observation="cell", reward=("next", "gain"))
+    keys = OPEKeys().set_keys(observation="cell", reward="gain")
     assert estimate(data, policy, method="fqe", gamma=mdp.gamma, tabular=True, keys=keys) == expected
 
 

@@ -68,13 +68,14 @@ def contiguous_episodes(
     *,
     episode_key: NestedKey,
     next_key: NestedKey = NEXT,
+    end_flags: tuple[NestedKey, ...] = END_FLAGS,
 ) -> tuple[TensorDictBase, torch.Tensor]:
     """Steps regrouped so each episode's steps are contiguous and in time order, and the episode lengths [E].
 
     Episodes are found by ``episode_key`` where the data has it (the key
     contract: taken as they are), else by ``("collector", "traj_ids")`` or, with
     neither, by environment (batch row); within each, a step whose
-    ``(next_key, "done" | "terminated" | "truncated")`` is set ends an episode.
+    ``(next_key, flag)`` is set, for any of ``end_flags`` (done, terminated, truncated), ends an episode.
     Episodes still running where the data ends (no end flag at their last
     step), and the oldest episode of a wrapped replay buffer (unless
     ``is_init`` marks its first step) are left out, with a warning giving how
@@ -91,7 +92,7 @@ def contiguous_episodes(
     n = data.shape[0]
     order = torch.sort(_first_appearance_rank(stream), stable=True).indices
     data, stream = data[order], stream[order]
-    ended = _ended(data, next_key)
+    ended = _ended(data, next_key, end_flags)
     new_stream = torch.ones(n, dtype=torch.bool)
     new_stream[1:] = stream[1:] != stream[:-1]
     starts = new_stream.clone()
@@ -147,12 +148,12 @@ def _ids(data: TensorDictBase, key: NestedKey) -> torch.Tensor:
     return ids.reshape(-1).to(torch.int64)
 
 
-def _ended(data: TensorDictBase, next_key: NestedKey) -> torch.Tensor | None:
+def _ended(data: TensorDictBase, next_key: NestedKey, end_flags: tuple[NestedKey, ...]) -> torch.Tensor | None:
     """bool [N]: any end flag set at the step; None where the data has none of them."""
     if next_key not in data.keys(include_nested=True):
         return None
     nxt = data.get(next_key)
-    flags = [nxt.get(k).as_subclass(torch.Tensor).reshape(data.shape[0], -1).any(-1) for k in END_FLAGS if k in nxt.keys()]
+    flags = [nxt.get(k).as_subclass(torch.Tensor).reshape(data.shape[0], -1).any(-1) for k in end_flags if k in nxt.keys(include_nested=True)]
     if not flags:
         return None
     return torch.stack(flags).any(0).cpu()

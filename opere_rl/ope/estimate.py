@@ -17,7 +17,7 @@ is V = L^π ρ, with L^π the expected discounted episode length under π
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
 
 import torch
@@ -26,7 +26,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from opere_rl.errors import OpereError
-from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, OBSERVATION, REWARD, TARGET_ACTION_PROBS, TERMINATED
+from opere_rl.keys import ACTION, ACTION_LOG_PROB, DONE, EPISODE, NEXT, OBSERVATION, REWARD, TARGET_ACTION_PROBS, TERMINATED, TRUNCATED
 from opere_rl.ope import importance, tabular as tab
 from opere_rl.ope.bootstrap import bootstrap_estimates, bootstrap_weights, percentile_interval, standard_error
 from opere_rl.ope.collected import contiguous_episodes
@@ -64,16 +64,51 @@ class OPEResult:
 
 @dataclass(frozen=True)
 class OPEKeys:
-    """The keys ``estimate`` reads (defaults: :mod:`opere_rl.keys`); ``next`` holds the next observation(s)."""
+    """The keys ``estimate`` reads, named as the losses' ``_AcceptedKeys`` name them (defaults: :mod:`opere_rl.keys`).
+
+    ``reward``, ``done``, ``terminated`` and ``truncated`` are read under
+    ``next`` (which also holds the next observation), as TorchRL's losses read
+    them; :meth:`set_keys` renames keys the way ``LossModule.set_keys`` does.
+
+    >>> OPEKeys().set_keys(reward="gain", action_log_prob="sample_log_prob").next_reward
+    ('next', 'gain')
+    """
 
     observation: NestedKey = OBSERVATION
     action: NestedKey = ACTION
     action_log_prob: NestedKey = ACTION_LOG_PROB
+    action_probs: NestedKey = TARGET_ACTION_PROBS
     episode: NestedKey = EPISODE
-    reward: NestedKey = (NEXT, REWARD)
-    terminated: NestedKey = (NEXT, TERMINATED)
+    reward: NestedKey = REWARD
+    done: NestedKey = DONE
+    terminated: NestedKey = TERMINATED
+    truncated: NestedKey = TRUNCATED
     next: NestedKey = NEXT
-    target_action_probs: NestedKey = TARGET_ACTION_PROBS
+
+    def set_keys(self, **kwargs: NestedKey) -> OPEKeys:
+        """A copy with the named keys changed; ValueError on a name that is not a key."""
+        unknown = sorted(set(kwargs) - {f.name for f in fields(self)})
+        if unknown:
+            raise ValueError(f"{unknown} are not keys of OPEKeys; known: {[f.name for f in fields(self)]}")
+        return replace(self, **kwargs)
+
+    @property
+    def next_reward(self) -> NestedKey:
+        return _under(self.next, self.reward)
+
+    @property
+    def next_terminated(self) -> NestedKey:
+        return _under(self.next, self.terminated)
+
+    @property
+    def end_flags(self) -> tuple[NestedKey, ...]:
+        """The flags under ``next`` that end an episode."""
+        return (self.done, self.terminated, self.truncated)
+
+
+def _under(prefix: NestedKey, key: NestedKey) -> NestedKey:
+    prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    return (*prefix, key) if isinstance(key, str) else (*prefix, *key)
 
 
 def estimate(
@@ -95,11 +130,11 @@ def estimate(
     Args:
         data: logged steps: flat [N] in the key contract (an episode id per
             step), TorchRL collector output as collected (any batch shape,
-            episodes by ``("collector", "traj_ids")``, ended by ``keys.next``'s
-            done/terminated/truncated flags; episodes still running are left
+            episodes by ``("collector", "traj_ids")``, ended by the done,
+            terminated or truncated flag under ``keys.next``; episodes still running are left
             out with a warning), or a replay buffer holding either (read in
             time order; see :func:`opere_rl.ope.collected.contiguous_episodes`).
-            Reads ``keys.reward`` (float [N, 1]) and, by method, ``keys.action``
+            Reads ``keys.reward`` (under ``keys.next``, float [N, 1]) and, by method, ``keys.action``
             (indices [N] or one-hot [N, K]), ``keys.action_log_prob`` (the
             behaviour log-probability [N], ``"sample_log_prob"`` where absent;
             IS-type methods), ``keys.observation`` and ``keys.terminated`` and
@@ -107,7 +142,7 @@ def estimate(
             indices, or one-hot rows, in ``observation`` and its next value).
         target_policy: a TensorDict module (or a callable taking a TensorDict)
             giving action probabilities [N, K] (see :func:`target_action_probs`:
-            ``keys.target_action_probs``, a distribution, ``probs`` or ``logits``); called on a shallow
+            ``keys.action_probs``, a distribution, ``probs`` or ``logits``); called on a shallow
             copy of ``data`` (and of ``data[keys.next]`` for the tabular methods),
             so ``data`` is left unchanged.
         method: ``mc`` (mean discounted return; on-policy data), ``is``, ``wis``,
@@ -156,7 +191,7 @@ def estimate(
         (0.8, True, 2000)
     """
     _check_arguments(method, gamma, tabular, n_bootstrap, confidence, neural)
-    data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next)
+    data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next, end_flags=keys.end_flags)
     estimator, terms = _estimator(method, data, target_policy, lengths, gamma, tabular, q_function, keys, neural, seed)
     n_episodes = len(lengths)
     value = float(estimator(torch.ones(1, n_episodes, dtype=torch.float64))[0])
@@ -234,10 +269,10 @@ def _estimator(
 ) -> tuple[Estimator, torch.Tensor | None]:
     """The method's estimator on episode weights, and its per-episode terms [E] for a mean-type method (else None)."""
     if method == "mc":
-        return _mean(discounted_returns(pad_episodes(_column(data, keys.reward, torch.float64), lengths), gamma))
-    probs = target_action_probs(target_policy, data, keys.target_action_probs)
+        return _mean(discounted_returns(pad_episodes(_column(data, keys.next_reward, torch.float64), lengths), gamma))
+    probs = target_action_probs(target_policy, data, keys.action_probs)
     if training is not None and not tabular and q_function is None and method in TABULAR_METHODS:
-        next_probs = target_action_probs(target_policy, data.get(keys.next), keys.target_action_probs)
+        next_probs = target_action_probs(target_policy, data.get(keys.next), keys.action_probs)
         steps, encoder = training_data(data, probs, next_probs, lengths, keys)
         if method != "fqe":
             return dice_estimator(method, steps, lengths, gamma, training, seed), None
@@ -251,7 +286,7 @@ def _estimator(
     if method in ("dr", "wdr"):
         table = _table(data, target_policy, probs, lengths, keys) if tabular and q_function is None else None
         model = tuple(pad_episodes(x, lengths) for x in _model_values(data, probs, table, gamma, q_function, method, keys))
-    reward = pad_episodes(_column(data, keys.reward, torch.float64), lengths)
+    reward = pad_episodes(_column(data, keys.next_reward, torch.float64), lengths)
     log_ratio = pad_episodes(_log_ratios(data, probs, keys), lengths)
     return _importance_estimator(method, reward, log_ratio, episode_mask(lengths), model, gamma)
 
@@ -305,15 +340,15 @@ def _table(
     state = _state_index(data, keys.observation)
     next_state = _state_index(next_data, keys.observation)
     seen, compact = torch.unique(torch.cat([state, next_state]), return_inverse=True)
-    next_probs = target_action_probs(target_policy, next_data, keys.target_action_probs)
+    next_probs = target_action_probs(target_policy, next_data, keys.action_probs)
     policy = probs.new_zeros(len(seen), probs.shape[-1])
     policy[compact] = torch.cat([probs, next_probs])
     return _Table(
         state=compact[: len(state)],
         action=_actions(data, probs.shape[-1], keys),
-        reward=_column(data, keys.reward, torch.float64),
+        reward=_column(data, keys.next_reward, torch.float64),
         next_state=compact[len(state) :],
-        terminated=_column(data, keys.terminated, torch.bool),
+        terminated=_column(data, keys.next_terminated, torch.bool),
         first=first_steps(lengths),
         episode=episode_of_step(lengths),
         n_episodes=len(lengths),

@@ -72,8 +72,8 @@ def training_data(
     obs = data.get(keys.observation).as_subclass(torch.Tensor).cpu()
     next_obs = next_data.get(keys.observation).as_subclass(torch.Tensor).cpu()
     encoder = _Encoder(obs, next_obs)
-    reward = data.get(keys.reward).as_subclass(torch.Tensor).cpu().reshape(-1, 1).float()
-    terminated = data.get(keys.terminated).as_subclass(torch.Tensor).cpu().reshape(-1, 1).bool()
+    reward = data.get(keys.next_reward).as_subclass(torch.Tensor).cpu().reshape(-1, 1).float()
+    terminated = data.get(keys.next_terminated).as_subclass(torch.Tensor).cpu().reshape(-1, 1).bool()
     steps = TensorDict(
         {
             "observation": encoder(obs),
