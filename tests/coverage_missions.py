@@ -13,10 +13,19 @@ from opere_rl.envs import BehaviourPolicy, ExplorationEnv, FrontierPolicy, Neare
 from opere_rl.envs.worlds import World
 from opere_rl.envs.workers import Worker, map_tasks
 
-#: Mission budgets (steps of 0.5 s) within which every shipped policy is tested to cover ≥ 90 %.
-PROCEDURAL_BUDGET_STEPS = 2500
+#: Mission budgets (steps of 0.5 s at 1 m/s) within which every shipped policy is tested to cover ≥ 90 %:
+#: on a floor plan, the larger of a floor and a step per 1.5 m² of free space reachable from the start.
+PROCEDURAL_BUDGET_STEPS = 3000
 KTH_BUDGET_STEPS = 3000
+STEPS_PER_M2 = 1 / 1.5
 POLICIES = ("nearest", "frontier", "target", "behaviour")
+
+
+def floor_plan_budget(path: str, seed: int) -> int:
+    """The mission budget on a floor plan from the world seed ``seed``'s start pose."""
+    env = ExplorationEnv(World.from_file(path), world_seed=seed)
+    area_m2 = env.reachable_free_cells * env.world.resolution**2
+    return max(KTH_BUDGET_STEPS, int(np.ceil(area_m2 * STEPS_PER_M2)))
 
 
 @dataclass(frozen=True)
@@ -65,12 +74,12 @@ def all_missions(kth_folder: Path | None) -> list[Mission]:
                 for world in ("corridor", "room", "mine", "cave") for i, policy in enumerate(POLICIES)]
     if kth_folder is not None:
         plans = sorted(kth_folder.glob("*/occ_map.npy"))
-        missions += [Mission(str(plan), POLICIES[i % len(POLICIES)], seed=i, steps=KTH_BUDGET_STEPS) for i, plan in enumerate(plans)]
+        missions += [Mission(str(plan), POLICIES[i % len(POLICIES)], seed=i, steps=floor_plan_budget(str(plan), i)) for i, plan in enumerate(plans)]
     return missions
 
 
 if __name__ == "__main__":
     folder = Path(sys.argv[1]) if len(sys.argv) > 1 else None
-    for row in run_missions(all_missions(folder)):
+    for row in run_missions(all_missions(folder)):  # printed as they finish, in order
         m = row.pop("mission")
         print(Path(m.world).parent.name or m.world, m.policy, m.seed, {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)

@@ -275,6 +275,30 @@ def test_candidates_in_the_robot_frame():
     np.testing.assert_array_equal(same_mask, mask)
 
 
+def test_a_pinned_viewpoint_is_offered_first_even_when_the_k_largest_leave_it_out():
+    # Known free 20 × 20 m with three unknown square holes of different sizes: three frontier pieces.
+    grid = OccupancyGrid(0.1)
+    grid.ensure_contains(-10.0, -10.0, 10.0, 10.0)
+    grid.log_odds[:] = -2.0
+    grid.lidar_seen[:] = True
+    holes = {(60, 60): 10, (140, 60): 6, (60, 140): 3}  # (row, col) of a corner: side in cells
+    for (r, c), side in holes.items():
+        grid.log_odds[r : r + side, c : c + side] = 0.0
+        grid.lidar_seen[r : r + side, c : c + side] = False
+    pose = Pose2D(0.0, 0.0, 0.0, 0.0)
+    options = CandidateOptions(num_candidates=2, min_frontier_cells=3, max_piece_cells=1000)
+    candidates, mask = candidate_viewpoints(grid, pose, options)
+    sizes = candidates[mask, 4].tolist()
+    assert sorted(sizes, reverse=True) == sizes and len(sizes) == 2  # the two largest: the smallest hole is left out
+    smallest_xy = np.array(grid.cell_centres(61, 141))
+    near_smallest = lambda x, y: np.hypot(x - smallest_xy[0], y - smallest_xy[1]) < 1.0
+    pinned, pinned_mask = candidate_viewpoints(grid, pose, options, first=near_smallest)
+    assert pinned_mask.tolist() == [True, True]
+    x, y = pinned[0, 0], pinned[0, 1]  # robot frame = world frame here
+    assert near_smallest(np.array([x]), np.array([y]))[0] and pinned[0, 4] < sizes[-1]
+    np.testing.assert_array_equal(pinned[1], candidates[0])  # then the largest, as before
+
+
 # ---- the state image ----------------------------------------------------------------
 def test_map_image_is_robot_centred_with_heading_up():
     grid = _open_grid()

@@ -223,6 +223,11 @@ class ExplorationEnv(gym.Env):
         return render_topdown(self.world, state["sensors"].mapper.grid, state["sensors"].pose, state["objects"],
                               state["path"], state["observation"])
 
+    @property
+    def reachable_free_cells(self) -> int:
+        """The world's free cells reachable from the start by the robot's disc: what coverage fractions count."""
+        return len(self._reachable_xy)
+
     # ---- snapshots --------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         """An exact snapshot (map, pose, objects, step, time, RNG) for :meth:`set_state`."""
@@ -295,16 +300,17 @@ class ExplorationEnv(gym.Env):
         """The state's observation, after the goal guards have seen the cycle's outcome
         (``remaining_m`` to the goal, whether it ``cannot_get_nearer``). Candidates near a
         blacklisted viewpoint are masked; where no valid candidate is left near the robot,
-        candidates come from the whole map; the one continuing the current goal is flagged."""
+        candidates come from the whole map; the one continuing the current goal is always
+        among them (first) and flagged."""
         sensors, guard = self._state["sensors"], self._state["guard"]
         lidar_cells = int(np.count_nonzero(sensors.mapper.grid.lidar_seen))
         guard.moved(np.array([sensors.pose.x, sensors.pose.y]), remaining_m, lidar_cells, cannot_get_nearer=cannot_get_nearer)
-        observation = sensors.observation(camera=True, keep=guard.keeps)
+        observation = sensors.observation(camera=True, keep=guard.keeps, first=guard.continues_goal)
         if not observation[keys.CANDIDATE_MASK].any():
             options = self.trajectory_options.mapping.candidates
             wide = replace(options, search_range_m=float(max(self.world.size_m)))
             observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK] = candidate_viewpoints(
-                sensors.mapper.grid, sensors.pose, wide, keep=guard.keeps
+                sensors.mapper.grid, sensors.pose, wide, keep=guard.keeps, first=guard.continues_goal
             )
         world_xy = _to_world(sensors.pose, observation[keys.CANDIDATES][:, :2])
         guard.flag_current(observation[keys.CANDIDATES], world_xy, observation[keys.CANDIDATE_MASK])

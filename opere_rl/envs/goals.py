@@ -13,9 +13,9 @@ what comes of it and rules out what cannot pay:
   the robot no nearer to;
 - candidates within :data:`BLACKLIST_RADIUS_M` of a blacklisted goal are never
   offered again this episode;
-- the candidate that continues the goal being pursued is flagged
-  (``current_goal`` feature), so that a policy can keep its goal instead of
-  dithering between two;
+- the candidate that continues the goal being pursued is always offered
+  (first) and flagged (``current_goal`` feature), so that a policy can keep
+  its goal until it is reached or given up instead of dithering between two;
 - a *stall* is counted when the robot stays within :data:`STALL_RADIUS_M` for
   :data:`STALL_STEPS` cycles without its LiDAR seeing a new cell (the goal then
   pursued is blacklisted too), and so are goal switches (a new goal while the
@@ -118,6 +118,12 @@ class GoalGuard:
         """bool [n]: which viewpoints (world x [n], y [n]) may be offered: none near a blacklisted goal or a visited pose."""
         points = np.stack([np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)], axis=1)
         return _farther_than(points, self.blacklist, BLACKLIST_RADIUS_M) & _farther_than(points, self.visited, VISITED_RADIUS_M)
+
+    def continues_goal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """bool [n]: which viewpoints (world x [n], y [n]) lie within :data:`GOAL_MATCH_RADIUS_M` of the current goal."""
+        if self.goal is None:
+            return np.zeros(len(x), dtype=bool)
+        return np.hypot(np.asarray(x) - self.goal.xy[0], np.asarray(y) - self.goal.xy[1]) < GOAL_MATCH_RADIUS_M
 
     def flag_current(self, candidates: np.ndarray, candidates_xy: np.ndarray, mask: np.ndarray) -> None:
         """Set the ``current_goal`` feature of ``candidates`` [K, F] in place: 1 on the valid candidate

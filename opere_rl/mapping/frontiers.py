@@ -187,6 +187,7 @@ def candidate_viewpoints(
     options: CandidateOptions = CandidateOptions(),
     view: LocalView | None = None,
     keep: ViewpointFilter | None = None,
+    first: ViewpointFilter | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The K candidate viewpoints of the current map, padded with a mask.
 
@@ -195,7 +196,9 @@ def candidate_viewpoints(
     decision on a large map), largest first (ties: nearest first), at most K.
     ``view`` passes a window already computed around the robot (at least as
     large), to share it with the map image. Viewpoints that ``keep`` rules
-    out (e.g. a planner's blacklist) are dropped before the K are chosen.
+    out (e.g. a planner's blacklist) are dropped before the K are chosen;
+    those ``first`` marks (e.g. the goal being pursued) come before the rest.
+    
 
     Returns:
         candidates float32 [K, F] with features in
@@ -226,7 +229,8 @@ def candidate_viewpoints(
     cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
     fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
     distance = np.hypot(fx, fy)
-    chosen = np.lexsort((distance, -sizes))[:k]
+    pinned = first(wx, wy) if first is not None else np.zeros(len(wx), dtype=bool)
+    chosen = np.lexsort((distance, -sizes, ~pinned))[:k]
     unseen = grid.lidar_seen[rows, cols] & ~grid.camera_seen[rows, cols]
     half_width = int(round(options.viewpoint_radius_m / grid.resolution))
     unseen_counts = box_counts(unseen, vrows[chosen], vcols[chosen], half_width)

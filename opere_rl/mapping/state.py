@@ -149,11 +149,11 @@ class ExplorationMapper:
         grid = self.grid
         return np.array([np.count_nonzero(grid.camera_seen), np.count_nonzero(grid.lidar_seen), len(self.objects)], dtype=np.float32)
 
-    def observation(self, pose: Pose2D, *, candidates: bool = True, keep: ViewpointFilter | None = None) -> dict[str, np.ndarray]:
+    def observation(self, pose: Pose2D, *, candidates: bool = True, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None) -> dict[str, np.ndarray]:
         """The map part of a state at ``pose``: ``pose``, ``coverage``,
         ``map_image`` uint8 [3, M, M] and, with ``candidates``, ``candidates``
         float32 [K, F] and ``candidate_mask`` bool [K] (a logged decision may
-        bring its own), none of them ruled out by ``keep``."""
+        bring its own), none of them ruled out by ``keep``, those ``first`` marks first."""
         options = self.options
         half_extent = options.map_extent_m / np.sqrt(2) + options.resolution
         if candidates:
@@ -166,6 +166,6 @@ class ExplorationMapper:
         }
         if candidates:
             observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK] = candidate_viewpoints(
-                self.grid, pose, options.candidates, view, keep
+                self.grid, pose, options.candidates, view, keep, first
             )
         return observation
