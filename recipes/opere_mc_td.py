@@ -27,14 +27,17 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+import numpy as np
 import opere_mc_td_utils as U
-from opere_mc_td_report import METHODS, aggregate, figures, write_report
+from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
 from opere_rl.data import load_dataset
-from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_truth_values
+from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
 from opere_rl.envs.simulate import simulate_dataset
 from opere_rl.errors import OpereError, run_command
+from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.predictors import fit_baselines
 from opere_rl.training import torch_threads
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
@@ -63,13 +66,20 @@ def barrier() -> None:
 
 
 class Run:
-    """One (environment, seed) run: its folder of stage outputs, each written atomically and reused when present."""
+    """One (environment, seed) run: its folder of stage outputs, each written atomically and reused when present.
+
+    Worlds are split (:func:`opere_mc_td_utils.world_seeds`): behaviour episodes on the training
+    worlds; validation worlds choose the epoch (early stopping) and the online learning rate;
+    test worlds, never seen before, and one real KTH floor plan give every reported number.
+    """
 
     def __init__(self, cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger):
         self.cfg, self.env_name, self.seed, self.logger = cfg, env_name, seed, logger
         self.dir = Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}"
         self.target = TargetPolicy()
         self.timings: dict[str, float] = {}
+        self.worlds = U.world_seeds(seed, cfg.worlds)
+        self.kth_plan = U.kth_plan(cfg.kth, seed)
 
     def timed(self, name: str, compute):
         started = time.perf_counter()
@@ -77,12 +87,13 @@ class Run:
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - started
         return value
 
-    def env(self, max_steps: int | None = None) -> ExplorationEnv:
+    def env(self, world: str | int, max_steps: int | None = None) -> ExplorationEnv:
+        """The environment of a procedural world seed (an int) or of the run's KTH plan ("kth")."""
         e = self.cfg.env
-        return ExplorationEnv(
-            self.env_name, world_seed=e.world_seed, camera_size=e.camera_size, map_size=e.map_size,
-            max_steps=max_steps or e.max_steps,
-        )
+        common = dict(camera_size=e.camera_size, map_size=e.map_size, max_steps=max_steps or e.max_steps)
+        if world == "kth":
+            return ExplorationEnv(World.from_file(self.kth_plan), world_seed=self.seed, **common)
+        return ExplorationEnv(self.env_name, world_seed=int(world), **common)
 
     def stage(self, name: str, compute):
         """The stage's saved output, or ``compute()`` saved atomically first."""
@@ -106,23 +117,32 @@ class Run:
         return on_epoch
 
     # ---- stages ----------------------------------------------------------------------------
-    def datasets(self):
-        """Training (behaviour policy) and test (target policy) datasets, simulated through MCAP logs."""
-        data = self.cfg.data
-        for part, policy, episodes, sim_seed in (
-            ("train", BehaviourPolicy(self.seed), data.train_episodes, self.seed),
-            ("test", self.target, data.test_episodes, self.seed + TEST_SEED_OFFSET),
-        ):
-            if RANK == 0 and not (self.dir / part).exists():
-                simulate_dataset(self.env(), policy, self.dir / part, episodes=episodes, seed=sim_seed, gamma=data.gamma, progress=self.cfg.progress)
+    def simulated(self, part: str, world: str | int, policy, episodes: int, sim_seed: int):
+        """The dataset [N] of ``episodes`` of ``policy`` in one world, simulated through MCAP logs (rank 0), in memory."""
+        folder = self.dir / part
+        if RANK == 0 and not folder.exists():
+            simulate_dataset(self.env(world), policy, folder, episodes=episodes, seed=sim_seed, gamma=self.cfg.data.gamma, progress=self.cfg.progress)
         barrier()
-        train = U.with_target_probs(load_dataset(self.dir / "train" / "dataset").storage[:], self.target)
-        test = U.with_target_probs(load_dataset(self.dir / "test" / "dataset").storage[:], self.target)
-        return train, test
+        return U.with_target_probs(load_dataset(folder / "dataset").storage[:], self.target)
 
-    def models(self, train):
+    def datasets(self) -> dict:
+        """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
+        and KTH (target policy, a real floor plan; absent where the data is) datasets."""
+        data, w = self.cfg.data, self.worlds
+        train = [self.simulated(f"train_w{world}", world, BehaviourPolicy(self.seed * 100 + i), data.train_episodes, self.seed)
+                 for i, world in enumerate(w["train"])]
+        sets = {"train": U.concat_datasets(train)}
+        for part, count in (("validation", data.validation_episodes), ("test", data.test_episodes)):
+            sets[part] = U.concat_datasets([self.simulated(f"{part}_w{world}", world, self.target, count, self.seed + TEST_SEED_OFFSET)
+                                            for world in w[part]])
+        if self.kth_plan is not None:
+            sets["kth"] = self.simulated("kth", "kth", self.target, self.cfg.kth.episodes, self.seed + TEST_SEED_OFFSET)
+        return sets
+
+    def models(self, train, validation):
         cfg, training = self.cfg, U.budget(self.cfg.train)
         seed = U.stage_seed(self.env_name, self.seed, "models")
+        curves: dict[str, list[float]] = {}
 
         def fitted(name: str, build, fit):
             module = build()
@@ -136,47 +156,68 @@ class Run:
                 U.save_atomic(module.state_dict(), path)
             return module.eval()
 
+        def mc(name: str):
+            return lambda v: curves.__setitem__(name, U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation))
+
         m, b = cfg.model, cfg.baselines
         scale = U.target_scale(train.get(keys.MC_RETURN)[:])
-        return {
-            "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_mc(v, train, training, seed, self.log("Ours"), "Ours (MC)")),
-            "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed), lambda v: U.train_mc(v, train, training, seed, self.log("single"), "single network (MC)")),
+        models = {
+            "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed), mc("Ours")),
+            "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed), mc("single network")),
             "IS": fitted("is", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_is(v, train, m, training, b, seed, self.log("IS"))),
             "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed, scale), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
             "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed, scale), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
         }
+        if curves and RANK == 0:
+            U.save_atomic(curves, self.dir / "checkpoints" / "validation_curves.json")
+        models.update(fit_baselines(train))
+        return models
 
-    def adapter(self, value) -> OnlineTDAdapter:
+    def adapter(self, value, lr: float) -> OnlineTDAdapter:
         o = self.cfg.online
-        return OnlineTDAdapter(value, lr=o.lr, gamma=self.cfg.data.gamma, updates_per_step=o.updates_per_step)
+        return OnlineTDAdapter(value, lr=lr, gamma=self.cfg.data.gamma, updates_per_step=o.updates_per_step)
+
+    def tuning(self, models, validation) -> dict:
+        """The online learning rate with the lowest NRMSE on the validation worlds' episodes (``online.lr`` a list to choose from)."""
+        episodes, truth = U.split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
+        scores = {}
+        with torch_threads(1):
+            for lr in self.cfg.online.lr:
+                value = U.online_predictions(self.adapter(models["Ours"], lr), episodes, f"validation: online lr {lr:g}")["value"]
+                scores[str(lr)] = nrmse(value, truth)
+        curves_path = self.dir / "checkpoints" / "validation_curves.json"
+        curves = U.load(curves_path) if curves_path.exists() else {}
+        return {"online_lr": float(min(scores, key=scores.get)), "validation_nrmse_by_online_lr": scores,
+                "epochs": {name: int(np.argmin(c)) + 1 for name, c in curves.items() if c}}
 
     def decisions(self, episodes):
-        """The branching decision points of the test episodes, with the expert's choice (rollouts)."""
-        return U.decision_points(self.env(), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
+        """The branching decision points of the test world's episodes, with the expert's choice (rollouts)."""
+        return U.decision_points(self.env(self.worlds["test"][0]), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
 
-    def predictions(self, models, test, episodes, points):
-        """V(s_t) of every method on every test step, with the truth and the exploration %, and
-        Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
+    def predictions(self, models, data, episodes, points, lr: float):
+        """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
+        and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
         with torch_threads(1):
-            ours = U.online_predictions(self.adapter(models["Ours"]), episodes, "Ours: online TD(0)", points)
-            single = U.online_predictions(self.adapter(models["single network"]), episodes, "single network: online TD(0)")
-        offline = U.ensemble_predictions(models["Ours"], test)
+            ours = U.online_predictions(self.adapter(models["Ours"], lr), episodes, "Ours: online TD(0)", points)
+            single = U.online_predictions(self.adapter(models["single network"], lr), episodes, "single network: online TD(0)")
+        offline = U.ensemble_predictions(models["Ours"], data)
         return {
-            "truth": test.get(keys.MC_RETURN)[:, 0].clone(),
+            "truth": data.get(keys.MC_RETURN)[:, 0].clone(),
             "x": torch.cat([U.exploration_fraction(e) for e in episodes]),
-            "episode": test.get(keys.EPISODE)[:].clone(),
+            "episode": data.get(keys.EPISODE)[:].clone(),
             "Ours": ours["value"], "Ours members": ours["members"], "Ours picks": ours["picks"],
             "w/o TD": offline["value"], "w/o TD members": offline["members"],
             "single network": single["value"],
-            "IS": U.ensemble_predictions(models["IS"], test)["value"],
-            "FQE": U.q_state_values(models["FQE"], test),
-            "DICE": U.q_state_values(models["DICE"], test),
+            "IS": U.ensemble_predictions(models["IS"], data)["value"],
+            "FQE": U.q_state_values(models["FQE"], data),
+            "DICE": U.q_state_values(models["DICE"], data),
+            **{name: models[name].predict(data).float() for name in BASELINES},
         }
 
     def rollout_truth(self, test, episodes):
         """Rollout values of the target policy at every ``stride``-th test step (``ground_truth=rollouts``)."""
         r = self.cfg.rollouts
-        env, values, steps = self.env(), [], []
+        env, values, steps = self.env(self.worlds["test"][0]), [], []
         for index, episode in enumerate(episodes):
             picks = set(range(0, episode.shape[0], r.stride))
             states = U.replay_states(env, U.episode_seed(self.seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
@@ -191,48 +232,63 @@ class Run:
         """Each method's picks at the decision points, with the expert's and the logged planner's."""
         scorers = self.scorers(models)
         picks = {"Frontier": [p["logged"] for p in points], "Ours": predictions["Ours picks"]}
-        for method in ("IS", "FQE", "DICE"):
+        for method in ("Nearest-frontier", "IS", "FQE", "DICE", *BASELINES):
             picks[method] = U.regret_picks(points, scorers[method])
         return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
                 "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
 
     def scorers(self, models):
+        env = self.env(self.worlds["test"][0])
+        stride = env.speed_mps * env.step_dt_s
         return {
+            "Frontier": U.frontier_scorer(self.target),
+            "Nearest-frontier": U.nearest_scorer(),
             "IS": U.value_scorer(models["IS"]),
             "FQE": U.q_scorer(models["FQE"]),
             "DICE": U.q_scorer(models["DICE"]),
+            **{name: U.predictor_scorer(models[name], stride) for name in BASELINES},
         }
 
-    def closed_loop(self, models):
-        """Coverage over one mission per method from the same start (Ours adapting online)."""
-        env, scorers = self.env(self.cfg.closed_loop.steps), self.scorers(models)
-        scorers["Frontier"] = U.frontier_scorer(self.target)
+    def closed_loop(self, models, world: str | int, lr: float):
+        """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online)."""
+        env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
         seed = U.stage_seed("closed_loop", self.seed)
         out = {}
         with torch_threads(1):
-            for method in ("Frontier", *METHODS):
-                adapter = self.adapter(models["Ours"]) if method == "Ours" else None
+            for method in PLANNERS:
+                adapter = self.adapter(models["Ours"], lr) if method == "Ours" else None
                 scorer = U.value_scorer(adapter.module) if adapter is not None else scorers[method]
-                out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, desc=f"closed loop: {method}")
+                out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, desc=f"closed loop ({world}): {method}")
         return out
 
     def run(self) -> dict:
         """All stages; returns this run's raw results."""
         started = time.perf_counter()
-        train, test = self.timed("data", self.datasets)
-        models = self.timed("training", lambda: self.models(train))
+        sets = self.timed("data", self.datasets)
+        models = self.timed("training", lambda: self.models(sets["train"], sets["validation"]))
         if RANK > 0:  # under torchrun the other ranks only help train
             return {}
-        episodes = U.split_by_episode(test)
+        tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
+        lr = tuned["online_lr"]
+        episodes = U.split_by_episode(sets["test"])
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
-        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, test, episodes, points)))
+        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, lr)))
         results = {
+            "worlds": self.worlds,
+            "tuning": tuned,
             "predictions": predictions,
             "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
-            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models))),
+            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], lr))),
         }
+        if "kth" in sets:
+            kth_episodes = U.split_by_episode(sets["kth"])
+            results["kth_plan"] = Path(self.kth_plan).parent.name
+            results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
+                "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], lr)))
+            results["kth_closed_loop"] = self.timed("closed loop", lambda: self.stage(
+                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", lr)))
         if self.cfg.ground_truth == "rollouts":
-            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(test, episodes)))
+            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(sets["test"], episodes)))
         print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
               + f"; {time.perf_counter() - started:.0f} s", flush=True)
         return results
@@ -244,8 +300,13 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"unknown environments {sorted(unknown)}: choose from corridor, room, mine, cave", "envs")
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
-    if min(cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.test_episodes) < 1:
-        raise OpereError("num_seeds, workers, threads, data.train_episodes and data.test_episodes must be >= 1", "config")
+    counts = (cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.validation_episodes, cfg.data.test_episodes,
+              cfg.worlds.train, cfg.worlds.validation, cfg.worlds.test)
+    if min(counts) < 1:
+        raise OpereError("num_seeds, workers, threads, data.*_episodes and worlds.* must be >= 1", "config")
+    lrs = list(cfg.online.lr) if OmegaConf.is_list(cfg.online.lr) else None
+    if not lrs or any(not isinstance(lr, (int, float)) or lr < 0 for lr in lrs):
+        raise OpereError(f"online.lr must be a non-empty list of learning rates >= 0 to choose from, got {cfg.online.lr}", "online.lr")
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)

@@ -6,22 +6,32 @@ defaults:
 
 envs: [corridor, room, mine, cave]
 seed: 0              # base seed: run i uses seed + i
-num_seeds: 2         # tables give [mean, std] over these runs
+num_seeds: 3         # tables give [mean, std] over these runs and 95 % bootstrap intervals over runs and test episodes
 workers: 2           # (environment, seed) runs in parallel processes
 threads: 1           # torch CPU threads per run (online steps always run on one)
 output_dir: outputs/opere_mc_td/${now:%Y-%m-%d_%H-%M-%S}
 ground_truth: episode  # episode: per-state MC return of the test episode (the paper's); rollouts: also rollout values
 progress: true
 
+worlds:              # procedural worlds per run (world seeds, disjoint across splits and runs)
+  train: 2           # behaviour episodes are simulated in each
+  validation: 1      # every tunable setting (epochs, online lr) is chosen here
+  test: 1            # never seen before the final evaluation; the first also hosts regret and closed loop
+
+kth:                 # a real floor plan per run, a separate test set (skipped where the data folder is absent)
+  folder: null       # null: floorplans/kth in the project's shared data beside the checkout ($OPERE_SHARED_DATA overrides)
+  plans: [50052749, 50052750, 50052751, 50052752]
+  episodes: 1
+
 env:
-  world_seed: 0
   camera_size: 32
   map_size: 32
   max_steps: 100     # steps of 0.5 s per simulated episode
 
 data:
-  train_episodes: 4  # behaviour-policy episodes (training data)
-  test_episodes: 2   # target-policy episodes (test data)
+  train_episodes: 2       # behaviour-policy episodes per training world
+  validation_episodes: 1  # target-policy episodes per validation world
+  test_episodes: 2        # target-policy episodes per test world
   gamma: 1.0
 
 model:
@@ -30,12 +40,12 @@ model:
   pretrained: false  # true: torchvision ImageNet weights from the local torch cache
 
 train:
-  epochs: 6
+  epochs: 6          # at most: the epoch with the lowest validation NRMSE is kept (Ours, single network)
   batch_size: 32
   lr: 1.0e-3
 
 online:
-  lr: 1.0e-5         # Adam; larger rates made the adapted values drift (measured on corridor: 1e-4, 3e-5, 1e-5)
+  lr: [0.0, 1.0e-5, 1.0e-4]  # Adam; the rate with the lowest validation NRMSE is used (0: no adaptation)
   updates_per_step: 1
 
 baselines:
@@ -47,15 +57,15 @@ baselines:
   dice: bestdice
 
 regret:
-  per_episode: 3     # evenly spaced branching steps examined per test episode
-  rollouts: 2        # expert: rollouts of the target policy per candidate
-  horizon: 20        # expert: steps per rollout
+  per_episode: 2     # evenly spaced branching steps examined per test episode
+  rollouts: 8        # expert: rollouts of the target policy per candidate
+  horizon: 15        # expert: steps per rollout
   min_margin: 0.05   # keep decisions where the expert's best beats the runner-up by this fraction
   gamma: ${data.gamma}
   processes: 1
 
 closed_loop:
-  steps: 60          # mission length (steps of 0.5 s), the same for every method
+  steps: 60          # mission length (steps of 0.5 s), the same for every planner
 
 rollouts:            # only with ground_truth=rollouts
   stride: 10

@@ -1,23 +1,37 @@
-"""The OPERE recipe's report: the paper's four tables from the runs' raw results, the figures,
-and results.json / results.md (written atomically)."""
+"""The OPERE recipe's report: the paper's four tables from the runs' raw results, with trivial
+baselines, 95 % bootstrap intervals and a verdict per claim; the figures; results.json /
+results.md (written atomically).
+
+Every cell is the mean over seeds of a per-seed figure (``[mean, std]``, as before) and, beside it
+under ``<name>_ci``, ``{"mean", "ci": [lo, hi]}``: the percentile bootstrap over seeds and the test
+episodes (or decisions) within each (:func:`opere_rl.metrics.bootstrap_interval`). A claim is
+"holds" or "does not hold" where the interval of the paired difference excludes 0, else "cannot tell".
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from opere_rl.metrics import nrmse, r2_score
+from opere_rl.metrics import bootstrap_interval, nrmse, r2_score
 from opere_rl.plotting import ValueTrace, coverage_figure, value_figure
+from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 
-METHODS = ("IS", "FQE", "DICE", "Ours")
-PLANNERS = ("Frontier", "IS", "FQE", "DICE", "Ours")
-ABLATIONS = {"w/o TD": "w/o TD", "w/ TD": "Ours", "single network": "single network"}  # table-4 row -> prediction key
+BASELINES = (TIME_ONLY, COVERAGE_ONLY)
+METHODS = ("IS", "FQE", "DICE", "Ours", *BASELINES)  # table 1
+PLANNERS = ("Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours")  # table 3 (closed loop)
+PICKERS = (*PLANNERS, *BASELINES)  # table 2 (regret)
+ABLATIONS = {"w/o TD": "w/o TD", "w/ TD": "Ours", "single network": "single network", TIME_ONLY: TIME_ONLY, COVERAGE_ONLY: COVERAGE_ONLY}
+CLOSED_LOOP = ("lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls")
+FITS = {"nrmse": nrmse, "r2": r2_score}
+LOWER_IS_BETTER = {"nrmse": True, "r2": False, "regret": True, "lidar_auc": False}
 
 Stat = list  # [mean, std] over seeds (None where no seed has a value)
 
@@ -31,153 +45,252 @@ def mean_std(values: list[float | None]) -> Stat:
     return [round(float(np.mean(present)), 6), round(std, 6)]
 
 
-def fit_scores(prediction: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
-    return {"nrmse": nrmse(prediction, truth), "r2": r2_score(prediction, truth)}
+def _interval(groups: list[list], statistic: Callable[[list], float | None], seed: int = 0) -> dict[str, Any]:
+    """``{"mean", "ci"}``: the mean over groups of ``statistic`` on all of a group's units, and its bootstrap interval."""
+    values = [statistic(g) for g in groups if g]
+    present = [v for v in values if v is not None and math.isfinite(v)]
+    ci = bootstrap_interval(groups, statistic, seed=seed)
+    return {"mean": round(float(np.mean(present)), 6) if present else None, "ci": None if ci is None else [round(c, 6) for c in ci]}
 
 
-def regret(run: dict, planner: str) -> float | None:
-    """Wrong picks / decisions of one run (None without decision points)."""
-    expert = run["regret"]["expert"]
-    if not expert:
-        return None
-    picks = run["regret"]["picks"][planner]
-    return float(np.mean([p != e for p, e in zip(picks, expert)]))
+def _safe(metric: Callable) -> Callable:
+    def wrapped(*args) -> float | None:
+        try:
+            return metric(*args)
+        except ValueError:  # undefined on a resample (e.g. constant truth)
+            return None
+    return wrapped
 
 
-def _fit_table(runs: list[dict], rows: dict[str, str], truth_of) -> dict[str, dict[str, Stat]]:
+# ---- units: what the bootstrap resamples ----------------------------------------------------------
+def episode_units(predictions: dict, keys: tuple[str, ...]) -> list[dict[str, torch.Tensor]]:
+    """Per test episode: its truth and each method's predictions (``keys``)."""
+    episode = predictions["episode"]
+    return [{k: predictions[k][episode == e] for k in ("truth", *keys)} for e in torch.unique(episode)]
+
+
+def fit_of(metric: str, key: str, other: str | None = None) -> Callable[[list], float | None]:
+    """units → ``metric`` of ``key``'s predictions against the truth over the units' steps (minus ``other``'s: a paired difference)."""
+    score = _safe(FITS[metric])
+
+    def statistic(units: list[dict]) -> float | None:
+        truth = torch.cat([u["truth"] for u in units])
+        value = score(torch.cat([u[key] for u in units]), truth)
+        if other is None or value is None:
+            return value
+        base = score(torch.cat([u[other] for u in units]), truth)
+        return None if base is None else value - base
+
+    return statistic
+
+
+def decision_units(run: dict) -> list[dict[str, bool]]:
+    """Per decision point: whether each picker chose other than the expert."""
+    regret = run["regret"]
+    return [{p: regret["picks"][p][i] != e for p in PICKERS} for i, e in enumerate(regret["expert"])]
+
+
+def wrong_rate(picker: str, other: str | None = None) -> Callable[[list], float | None]:
+    def statistic(units: list[dict]) -> float | None:
+        if not units:
+            return None
+        rate = float(np.mean([u[picker] for u in units]))
+        return rate if other is None else rate - float(np.mean([u[other] for u in units]))
+    return statistic
+
+
+def mission_value(run_loop: dict, planner: str, key: str) -> float:
+    value = run_loop[planner][key]
+    return float(value[-1] if isinstance(value, list) else value)
+
+
+# ---- tables ----------------------------------------------------------------------------------------
+def _fit_table(runs: list[dict], rows: dict[str, str], source: str) -> dict[str, dict]:
+    keys = tuple(dict.fromkeys(rows.values()))
+    groups = [episode_units(run[source], keys) for run in runs]
     table = {}
     for row, key in rows.items():
-        scores = [fit_scores(*truth_of(run, key)) for run in runs]
-        table[row] = {m: mean_std([s[m] for s in scores]) for m in ("nrmse", "r2")}
+        table[row] = {}
+        for metric in FITS:
+            statistic = fit_of(metric, key)
+            table[row][metric] = mean_std([statistic(g) for g in groups])
+            table[row][f"{metric}_ci"] = _interval(groups, statistic)
     return table
 
 
-def _episode_truth(run: dict, key: str) -> tuple[torch.Tensor, torch.Tensor]:
-    p = run["predictions"]
-    return p[key], p["truth"]
+def _regret_table(runs: list[dict]) -> dict[str, dict]:
+    groups = [decision_units(run) for run in runs]
+    return {p: {"regret": mean_std([wrong_rate(p)(g) for g in groups]), "regret_ci": _interval(groups, wrong_rate(p))} for p in PICKERS}
 
 
-def _rollout_truth(run: dict, key: str) -> tuple[torch.Tensor, torch.Tensor]:
-    steps = torch.tensor(run["rollout_truth"]["steps"], dtype=torch.long)
-    return run["predictions"][key][steps], torch.tensor(run["rollout_truth"]["values"])
+def _closed_loop_table(loops: list[dict]) -> dict[str, dict]:
+    table = {}
+    for planner in PLANNERS:
+        table[planner] = {}
+        for key in CLOSED_LOOP:
+            values = [[mission_value(loop, planner, key)] for loop in loops]
+            table[planner][key] = mean_std([v[0] for v in values])
+            table[planner][f"{key}_ci"] = _interval(values, lambda units: float(np.mean(units)))
+    return table
 
 
 def aggregate(raw: dict[str, list[dict]], cfg) -> dict[str, Any]:
-    """The four tables (``[mean, std]`` over seeds) from each environment's runs."""
+    """The four tables (``[mean, std]`` over seeds, and intervals), on the test worlds and the KTH plans, and the claims."""
     results: dict[str, Any] = {"table1": {}, "table2": {}, "table3": {}, "table4": {}}
     for env, runs in raw.items():
-        results["table1"][env] = _fit_table(runs, {m: m for m in METHODS}, _episode_truth)
-        results["table2"][env] = {p: mean_std([regret(r, p) for r in runs]) for p in PLANNERS}
-        results["table3"][env] = {
-            p: {s: mean_std([r["closed_loop"][p][s][-1] for r in runs]) for s in ("camera", "lidar")} for p in PLANNERS
-        }
-        results["table4"][env] = _fit_table(runs, ABLATIONS, _episode_truth)
+        results["table1"][env] = _fit_table(runs, {m: m for m in METHODS}, "predictions")
+        results["table2"][env] = _regret_table(runs)
+        results["table3"][env] = _closed_loop_table([r["closed_loop"] for r in runs])
+        results["table4"][env] = _fit_table(runs, ABLATIONS, "predictions")
+        kth = [r for r in runs if "kth_predictions" in r]
+        if kth:
+            results.setdefault("table1_kth", {})[env] = _fit_table(kth, {m: m for m in METHODS}, "kth_predictions")
+            results.setdefault("table3_kth", {})[env] = _closed_loop_table([r["kth_closed_loop"] for r in kth])
         if cfg.ground_truth == "rollouts":
-            results.setdefault("table1_rollouts", {})[env] = _fit_table(runs, {m: m for m in METHODS}, _rollout_truth)
+            results.setdefault("table1_rollouts", {})[env] = _rollout_table(runs)
+        results.setdefault("tuning", {})[env] = [r["tuning"] for r in runs]
+        results.setdefault("worlds", {})[env] = [{**r["worlds"], "kth": r.get("kth_plan")} for r in runs]
+    results["claims"] = claims(raw)
     return results
 
 
+def _rollout_table(runs: list[dict]) -> dict[str, dict]:
+    table = {}
+    for method in METHODS:
+        scores = []
+        for run in runs:
+            steps = torch.tensor(run["rollout_truth"]["steps"], dtype=torch.long)
+            scores.append({m: _safe(f)(run["predictions"][method][steps], torch.tensor(run["rollout_truth"]["values"])) for m, f in FITS.items()})
+        table[method] = {m: mean_std([s[m] for s in scores]) for m in FITS}
+    return table
+
+
+# ---- claims ----------------------------------------------------------------------------------------
+def verdict(difference: dict[str, Any], lower_is_better: bool) -> str:
+    """"holds" / "does not hold" where the interval of (claimed better − other) excludes 0 the right / wrong way, else "cannot tell"."""
+    if difference["ci"] is None:
+        return "cannot tell"
+    low, high = difference["ci"]
+    better, worse = (high < 0, low > 0) if lower_is_better else (low > 0, high < 0)
+    return "holds" if better else "does not hold" if worse else "cannot tell"
+
+
+def _fit_claim(runs: list[dict], source: str, better: str, other: str) -> dict[str, Any]:
+    groups = [episode_units(run[source], (better, other)) for run in runs if source in run]
+    difference = _interval(groups, fit_of("nrmse", better, other))
+    return {"verdict": verdict(difference, lower_is_better=True), "nrmse_difference": difference}
+
+
+def _loop_claim(loops: list[dict], better: str, other: str) -> dict[str, Any]:
+    values = [[mission_value(loop, better, "lidar_auc") - mission_value(loop, other, "lidar_auc")] for loop in loops]
+    difference = _interval(values, lambda units: float(np.mean(units)))
+    return {"verdict": verdict(difference, lower_is_better=False), "lidar_auc_difference": difference}
+
+
+def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
+    """Each claim per environment: its verdict and the paired difference it rests on."""
+    out: dict[str, dict[str, dict]] = {}
+    for env, runs in raw.items():
+        kth_runs = [r for r in runs if "kth_predictions" in r]
+        entries = {
+            **{f"Ours predicts better than {m} (NRMSE)": _fit_claim(runs, "predictions", "Ours", m) for m in ("IS", "FQE", "DICE", *BASELINES)},
+            **{f"Ours predicts better than {m} on the KTH plan (NRMSE)": _fit_claim(kth_runs, "kth_predictions", "Ours", m)
+               for m in BASELINES if kth_runs},
+            "TD adaptation lowers NRMSE (w/ TD against w/o TD)": _fit_claim(runs, "predictions", "Ours", "w/o TD"),
+            "the ensemble predicts better than a single network (both with TD)": _fit_claim(runs, "predictions", "Ours", "single network"),
+        }
+        groups = [decision_units(run) for run in runs]
+        difference = _interval(groups, wrong_rate("Ours", "Frontier"))
+        entries["Ours' decision regret is below Frontier's"] = {"verdict": verdict(difference, True), "regret_difference": difference}
+        for other in ("Frontier", "Nearest-frontier"):
+            entries[f"the value-guided planner covers more than {other} (LiDAR AUC, test world)"] = _loop_claim([r["closed_loop"] for r in runs], "Ours", other)
+            if kth_runs:
+                entries[f"the value-guided planner covers more than {other} (LiDAR AUC, KTH plan)"] = _loop_claim([r["kth_closed_loop"] for r in kth_runs], "Ours", other)
+        for name, entry in entries.items():
+            out.setdefault(name, {})[env] = entry
+    return out
+
+
+# ---- figures ------------------------------------------------------------------------------------
 def figures(raw: dict[str, list[dict]], cfg, folder: Path) -> list[Path]:
-    """Fig. 4 (first seed, first test episode of each environment) and closed-loop coverage over time."""
+    """Fig. 4 (first seed, first test episode of each environment) and closed-loop coverage over time (bands over seeds)."""
     traces = {}
     for env, runs in raw.items():
         p = runs[0]["predictions"]
         first = p["episode"] == p["episode"][0]
         traces[env] = ValueTrace(
             x=p["x"][first].numpy(), truth=p["truth"][first].numpy(),
-            predictions={m: p[m][first].numpy() for m in ("IS", "FQE", "DICE", "w/o TD", "Ours")},
+            predictions={m: p[m][first].numpy() for m in ("IS", "FQE", "DICE", *BASELINES, "w/o TD", "Ours")},
             members=p["Ours members"][first].numpy(),
         )
-    coverage = {
-        env: {planner: {s: [r["closed_loop"][planner][s] for r in runs] for s in ("camera", "lidar")} for planner in PLANNERS}
-        for env, runs in raw.items()
-    }
+    coverage = {}
+    for env, runs in raw.items():
+        for label, key in ((env, "closed_loop"), (f"{env} (KTH plan)", "kth_closed_loop")):
+            loops = [r[key] for r in runs if key in r]
+            if loops:
+                coverage[label] = {planner: {s: [loop[planner][s] for loop in loops] for s in ("camera", "lidar")} for planner in PLANNERS}
     return [
         value_figure(traces, folder / "value_vs_exploration.png"),
         coverage_figure(coverage, 0.5, folder / "closed_loop_coverage.png"),
     ]
 
 
-def _cell(stat: Stat, digits: int = 3) -> str:
-    return "–" if stat[0] is None else f"{stat[0]:.{digits}f} ± {stat[1]:.{digits}f}"
+# ---- Markdown ---------------------------------------------------------------------------------------
+def _cell(entry: dict, metric: str, digits: int = 3) -> str:
+    """'mean [lo, hi]' of one table cell."""
+    ci = entry[f"{metric}_ci"]
+    if ci["mean"] is None:
+        return "–"
+    interval = "" if ci["ci"] is None else f" [{ci['ci'][0]:.{digits}f}, {ci['ci'][1]:.{digits}f}]"
+    return f"{ci['mean']:.{digits}f}{interval}"
 
 
-def _best(row: dict[str, Stat], lowest: bool) -> str | None:
-    """The entry with the best mean (the first among ties), None where no entry has one."""
-    scored = {k: v[0] for k, v in row.items() if v[0] is not None}
-    if not scored:
-        return None
-    return (min if lowest else max)(scored, key=scored.get)
+def _fit_lines(table: dict, rows: tuple[str, ...], title: str) -> list[str]:
+    lines = [title, "", "| env | " + " | ".join(f"{m} NRMSE | {m} R²" for m in rows) + " |", "|---" * (1 + 2 * len(rows)) + "|"]
+    for env, row in table.items():
+        lines.append(f"| {env} | " + " | ".join(f"{_cell(row[m], 'nrmse')} | {_cell(row[m], 'r2')}" for m in rows) + " |")
+    return lines + [""]
 
 
-def _ours_best(row: dict[str, Stat], lowest: bool) -> bool:
-    """Whether Ours' mean is at least as good as every other entry's (ties count)."""
-    ours = row.get("Ours", [None])[0]
-    others = [v[0] for k, v in row.items() if k != "Ours" and v[0] is not None]
-    if ours is None:
-        return False
-    return all(ours <= o for o in others) if lowest else all(ours >= o for o in others)
+def _loop_lines(table: dict, title: str) -> list[str]:
+    lines = [title, "", "| env | planner | LiDAR | camera | LiDAR AUC (s) | camera AUC (s) | goal switches | stalls |", "|---" * 8 + "|"]
+    for env, row in table.items():
+        for p in PLANNERS:
+            lines.append(f"| {env} | {p} | {_cell(row[p], 'lidar')} | {_cell(row[p], 'camera')} | {_cell(row[p], 'lidar_auc', 1)} | "
+                         f"{_cell(row[p], 'camera_auc', 1)} | {_cell(row[p], 'goal_switches', 1)} | {_cell(row[p], 'stalls', 1)} |")
+    return lines + [""]
 
 
 def markdown(results: dict[str, Any], raw: dict[str, list[dict]]) -> str:
-    """The tables and what they show, as Markdown."""
-    envs = list(results["table1"])
-    lines = ["# OPERE on the procedural worlds", "", f"[mean ± std] over {len(next(iter(raw.values())))} seed(s); {results['seconds']:.0f} s in all.", ""]
-    lines += ["## Table 1: value prediction on the test episodes (NRMSE ↓ / R² ↑ against the per-state MC return)", "",
-              "| env | " + " | ".join(f"{m} NRMSE | {m} R²" for m in METHODS) + " |", "|---" * (1 + 2 * len(METHODS)) + "|"]
-    for env in envs:
-        row = results["table1"][env]
-        lines.append(f"| {env} | " + " | ".join(f"{_cell(row[m]['nrmse'])} | {_cell(row[m]['r2'])}" for m in METHODS) + " |")
-    lines += ["", "## Table 2: normalised decision regret at branching points (wrong picks / decisions ↓)", "",
-              "| env | decisions | " + " | ".join(PLANNERS) + " |", "|---" * (2 + len(PLANNERS)) + "|"]
-    for env in envs:
+    """The tables and the verdicts, as Markdown."""
+    seeds = len(next(iter(raw.values())))
+    lines = ["# OPERE on the procedural worlds", "",
+             f"Mean over {seeds} seed(s) [95 % bootstrap interval over seeds and test episodes]; test worlds never seen in training "
+             f"or tuning; {results['seconds']:.0f} s in all.", ""]
+    lines += _fit_lines(results["table1"], METHODS, "## Table 1: value prediction on the test worlds (NRMSE ↓ / R² ↑ against the per-state MC return)")
+    if "table1_kth" in results:
+        lines += _fit_lines(results["table1_kth"], METHODS, "## Table 1 on the KTH floor plans (a model per environment; NRMSE ↓ / R² ↑)")
+    lines += ["## Table 2: normalised decision regret at branching points of the test worlds (wrong picks / decisions ↓)", "",
+              "| env | decisions | " + " | ".join(PICKERS) + " |", "|---" * (2 + len(PICKERS)) + "|"]
+    for env, row in results["table2"].items():
         n = sum(len(r["regret"]["expert"]) for r in raw[env])
-        lines.append(f"| {env} | {n} | " + " | ".join(_cell(results["table2"][env][p], 2) for p in PLANNERS) + " |")
-    lines += ["", "## Table 3: closed-loop coverage at the end of the mission (fraction of reachable free cells ↑)", "",
-              "| env | " + " | ".join(f"{p} camera | {p} LiDAR" for p in PLANNERS) + " |", "|---" * (1 + 2 * len(PLANNERS)) + "|"]
-    for env in envs:
-        row = results["table3"][env]
-        lines.append(f"| {env} | " + " | ".join(f"{_cell(row[p]['camera'])} | {_cell(row[p]['lidar'])}" for p in PLANNERS) + " |")
-    lines += ["", "## Table 4: ablation (NRMSE ↓ / R² ↑)", "",
-              "| env | " + " | ".join(f"{a} NRMSE | {a} R²" for a in ABLATIONS) + " |", "|---" * (1 + 2 * len(ABLATIONS)) + "|"]
-    for env in envs:
-        row = results["table4"][env]
-        lines.append(f"| {env} | " + " | ".join(f"{_cell(row[a]['nrmse'])} | {_cell(row[a]['r2'])}" for a in ABLATIONS) + " |")
+        lines.append(f"| {env} | {n} | " + " | ".join(_cell(row[p], "regret", 2) for p in PICKERS) + " |")
+    lines += [""]
+    lines += _loop_lines(results["table3"], "## Table 3: closed loop on the test worlds (coverage at the end ↑, areas under the coverage curves ↑)")
+    if "table3_kth" in results:
+        lines += _loop_lines(results["table3_kth"], "## Table 3 on the KTH floor plans")
+    lines += _fit_lines(results["table4"], tuple(ABLATIONS), "## Table 4: ablation and baselines (NRMSE ↓ / R² ↑)")
     if "table1_rollouts" in results:
-        lines += ["", "## Table 1 against rollout values of the target policy (NRMSE / R²)", "",
-                  "| env | " + " | ".join(f"{m} NRMSE | {m} R²" for m in METHODS) + " |", "|---" * (1 + 2 * len(METHODS)) + "|"]
-        for env in envs:
-            row = results["table1_rollouts"][env]
-            lines.append(f"| {env} | " + " | ".join(f"{_cell(row[m]['nrmse'])} | {_cell(row[m]['r2'])}" for m in METHODS) + " |")
-    lines += ["", "## Do the paper's claims hold here?", "", *findings(results), ""]
-    lines += ["![value vs exploration](figures/value_vs_exploration.png)", "", "![closed-loop coverage](figures/closed_loop_coverage.png)", ""]
+        lines += ["## Table 1 against rollout values of the target policy (NRMSE, R²: mean ± std)", ""]
+        for env, row in results["table1_rollouts"].items():
+            lines.append(f"- {env}: " + ", ".join(f"{m} {row[m]['nrmse'][0]:.3f} / {row[m]['r2'][0]:.2f}" for m in METHODS if row[m]["nrmse"][0] is not None))
+        lines += [""]
+    lines += ["## Claims (holds / does not hold / cannot tell, from the 95 % interval of the paired difference)", "",
+              "| claim | " + " | ".join(raw) + " |", "|---" * (1 + len(raw)) + "|"]
+    for claim, per_env in results["claims"].items():
+        lines.append(f"| {claim} | " + " | ".join(per_env.get(env, {}).get("verdict", "–") for env in raw) + " |")
+    lines += ["", "![value vs exploration](figures/value_vs_exploration.png)", "", "![closed-loop coverage](figures/closed_loop_coverage.png)", ""]
     return "\n".join(lines)
-
-
-def findings(results: dict[str, Any]) -> list[str]:
-    """The paper's claims checked against these tables, one bullet each, stated as measured."""
-    envs = list(results["table1"])
-    t1, t4 = results["table1"], results["table4"]
-    best_nrmse = {e: _best({m: t1[e][m]["nrmse"] for m in METHODS}, lowest=True) for e in envs}
-    best_r2 = {e: _best({m: t1[e][m]["r2"] for m in METHODS}, lowest=False) for e in envs}
-    both = [e for e in envs if best_nrmse[e] == "Ours" and best_r2[e] == "Ours"]
-    td_helps = [e for e in envs if None not in (t4[e]["w/ TD"]["nrmse"][0], t4[e]["w/o TD"]["nrmse"][0]) and t4[e]["w/ TD"]["nrmse"][0] < t4[e]["w/o TD"]["nrmse"][0]]
-    lower_var = [e for e in envs if None not in (t4[e]["w/ TD"]["nrmse"][1], t4[e]["single network"]["nrmse"][1]) and t4[e]["w/ TD"]["nrmse"][1] < t4[e]["single network"]["nrmse"][1]]
-    better_mean = [e for e in envs if None not in (t4[e]["w/ TD"]["nrmse"][0], t4[e]["single network"]["nrmse"][0]) and t4[e]["w/ TD"]["nrmse"][0] < t4[e]["single network"]["nrmse"][0]]
-    t2 = results["table2"]
-    regret_best = [e for e in envs if _ours_best(t2[e], lowest=True)]
-    t3 = results["table3"]
-    coverage_best = [e for e in envs if _ours_best({p: t3[e][p]["lidar"] for p in t3[e]}, lowest=False)]
-    others = {e: f"{best_nrmse[e]}/{best_r2[e]}" for e in envs if e not in both}
-    return [
-        f"- Ours has the lowest NRMSE and the highest R² in {len(both)} of {len(envs)} environments ({', '.join(both) or 'none'})"
-        + (f"; elsewhere the best NRMSE/R² are {', '.join(f'{e}: {v}' for e, v in others.items())}." if others else "."),
-        f"- TD adaptation lowers NRMSE in {len(td_helps)} of {len(envs)} environments ({', '.join(td_helps) or 'none'}); the paper reports three of four.",
-        f"- The ensemble against a single network: lower mean NRMSE in {len(better_mean)} of {len(envs)} ({', '.join(better_mean) or 'none'}), "
-        f"lower spread over seeds in {len(lower_var)} of {len(envs)} ({', '.join(lower_var) or 'none'}).",
-        f"- Decision regret: Ours is the lowest (ties included) in {len(regret_best)} of {len(envs)} environments ({', '.join(regret_best) or 'none'}).",
-        f"- Closed loop: Ours reaches the highest LiDAR coverage (ties included) in {len(coverage_best)} of {len(envs)} environments ({', '.join(coverage_best) or 'none'}).",
-    ]
 
 
 def _write_text(path: Path, text: str) -> None:

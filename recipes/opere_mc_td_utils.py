@@ -27,14 +27,16 @@ from opere_rl import keys
 from opere_rl.data import gather_rows
 from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
-from opere_rl.envs.policies import CandidatePolicy
+from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode, set_output_scale
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, write_action_log_prob
 from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
+from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
+from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.training import OfflineTraining, train_offline
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
@@ -168,6 +170,33 @@ def _decode(obj: Any) -> Any:
     return obj
 
 
+# ---- world splits ------------------------------------------------------------------------------
+#: Where each split's procedural world seeds start within a run's block of seeds (see :func:`world_seeds`).
+SPLIT_OFFSETS = {"train": 0, "validation": 100, "test": 200}
+WORLDS_PER_RUN = 1000
+
+
+def world_seeds(seed: int, counts) -> dict[str, list[int]]:
+    """The procedural world seeds of run ``seed``: ``counts.train`` training, ``counts.validation``
+    validation and ``counts.test`` test worlds, disjoint within the run and from every other run's
+    (run s draws from [1000 s, 1000 s + 1000)), so no test world is ever trained or tuned on."""
+    return {split: [WORLDS_PER_RUN * seed + offset + i for i in range(int(counts[split]))] for split, offset in SPLIT_OFFSETS.items()}
+
+
+#: The project's shared data beside the checkout (``$OPERE_SHARED_DATA`` overrides).
+SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def kth_plan(cfg, seed: int) -> str | None:
+    """The run's real floor plan (``cfg.plans`` in turn by seed) under ``cfg.folder`` (None: the KTH
+    plans of the shared data), or None where there are no plans or the plan's file is absent."""
+    if not cfg.plans:
+        return None
+    folder = Path(cfg.folder).expanduser() if cfg.folder else SHARED_DATA / "floorplans" / "kth"
+    path = folder / str(cfg.plans[seed % len(cfg.plans)]) / "occ_map.npy"
+    return str(path) if path.is_file() else None
+
+
 # ---- models --------------------------------------------------------------------------------
 def value_ensemble(model_cfg, members: int, seed: int) -> MinEnsembleValue:
     """The min-ensemble of DualEncoderValueNets (camera + map encoders per member)."""
@@ -232,11 +261,39 @@ def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple,
 
 
 # ---- training --------------------------------------------------------------------------------
-def train_mc(value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str) -> MinEnsembleValue:
-    """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units."""
+def train_mc(
+    value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str,
+    validation: TensorDictBase | None = None,
+) -> list[float]:
+    """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units.
+
+    With ``validation`` data, early stopping on it: after each epoch the ensemble's NRMSE against
+    the validation episodes' MC returns is measured, and the weights of the best epoch are kept
+    (their BatchNorm statistics are the running ones of that epoch; the precise-BN pass at the end
+    of training counts only where the last epoch is the best). Returns the NRMSE per epoch ([] without).
+    """
     set_output_scale(value, *target_scale(data.get(keys.MC_RETURN)[:]))
-    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=log, desc=name, progress=_PROGRESS["on"])
-    return value.eval()
+    scores: list[float] = []
+    best: dict[str, Any] = {}
+
+    def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
+        if log is not None:
+            log(epoch, metrics)
+        if validation is not None:
+            scores.append(validation_nrmse(value, validation))
+            if scores[-1] <= min(scores):
+                best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
+
+    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"])
+    if best and best["epoch"] != training.epochs - 1:
+        value.load_state_dict(best["state"])
+    value.eval()
+    return scores
+
+
+def validation_nrmse(value: MinEnsembleValue, data: TensorDictBase) -> float:
+    """NRMSE of the fixed ensemble's V(s) against ``mc_return`` on ``data`` (eval mode, then back as it was)."""
+    return nrmse(ensemble_predictions(value, data)["value"], data.get(keys.MC_RETURN)[:, 0])
 
 
 def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log) -> MinEnsembleValue:
@@ -324,6 +381,20 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
     return {"value": torch.stack(values), "members": torch.stack(members), "picks": picks}
 
 
+def concat_datasets(parts: list[TensorDictBase]) -> TensorDict:
+    """The flat datasets ``parts`` (each [N_i], its own episode ids) as one in memory [ΣN_i], episode ids
+    renumbered 0, 1, … in order so that episodes from different parts never share an id."""
+    renumbered, next_id = [], 0
+    for part in parts:
+        part = part.clone()
+        ids = part.get(keys.EPISODE)
+        _, inverse = torch.unique_consecutive(ids, return_inverse=True)
+        part.set(keys.EPISODE, inverse + next_id)
+        next_id += int(inverse.max()) + 1
+        renumbered.append(part)
+    return torch.cat(renumbered)
+
+
 def split_by_episode(data: TensorDictBase) -> list[TensorDictBase]:
     """The episodes of flat ``data`` [N] (contiguous), in order, in memory."""
     _, counts = torch.unique_consecutive(data.get(keys.EPISODE)[:].as_subclass(torch.Tensor), return_counts=True)
@@ -360,6 +431,31 @@ def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
 def frontier_scorer(policy: CandidatePolicy) -> Scorer:
     """The frontier planner's own scores (its probabilities): its greedy pick."""
     return Scorer(lambda observation, lookahead: np.asarray(policy.probs(observation), dtype=np.float64), needs_lookahead=False)
+
+
+def nearest_scorer() -> Scorer:
+    """The nearest-frontier planner (it keeps its current goal): its one-hot choice."""
+    return frontier_scorer(NearestFrontierPolicy())
+
+
+def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, stride_m: float) -> Scorer:
+    """Scores of a predictor that sees no images: its value at the state each candidate leads to, taken
+    as the current one (coverage, frontiers) at the step of arrival, ``ceil(distance / stride_m)`` steps
+    later. The observation must carry its ``step``."""
+
+    def score(observation: dict, lookahead: dict | None) -> np.ndarray:
+        candidates = torch.from_numpy(observation[keys.CANDIDATES])
+        k = candidates.shape[0]
+        travel = torch.ceil(candidates[:, keys.CANDIDATE_FEATURES.index("distance")] / stride_m).to(torch.int64)
+        data = TensorDict({
+            keys.STEP: int(observation[keys.STEP]) + travel,
+            keys.COVERAGE: torch.from_numpy(observation[keys.COVERAGE]).expand(k, -1),
+            keys.CANDIDATES: candidates.expand(k, -1, -1),
+            keys.CANDIDATE_MASK: torch.from_numpy(observation[keys.CANDIDATE_MASK]).expand(k, -1),
+        }, batch_size=[k])
+        return predictor.predict(data).numpy()
+
+    return Scorer(score, needs_lookahead=False)
 
 
 def best_valid(scores: np.ndarray, mask: np.ndarray) -> int:
@@ -405,6 +501,7 @@ def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: i
             if not expert.margin >= cfg.min_margin * abs(float(expert.values[expert.action])):
                 continue
             observation = env.set_state(snapshots[t])
+            observation[keys.STEP] = np.array(t)
             points.append({
                 "episode": index, "step": t, "expert": expert.action, "margin": expert.margin,
                 "logged": int(episode.get(keys.ACTION)[t]), "observation": observation,
@@ -432,12 +529,14 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
     return td
 
 
-def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None, desc: str = "") -> dict[str, list[float]]:
+def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None, desc: str = "") -> dict[str, Any]:
     """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate.
 
     With ``adapter``, its module adapts online on every real transition (TD(0)) and
     is the one that scores. Returns the camera and LiDAR coverage fractions after each step
-    (held at their last values once exploration ends early).
+    (held at their last values once exploration ends early), the areas under those curves
+    (``camera_auc``, ``lidar_auc``: fraction × seconds, trapezoids over the mission) and the
+    env's goal-guard counts at the end (``stalls``, ``goal_switches``).
     """
     observation, info = env.reset(seed=seed)
     coverage = {"camera": [info["camera_coverage"]], "lidar": [info["lidar_coverage"]]}
@@ -456,7 +555,11 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
         observation = next_observation
     for series in coverage.values():
         series.extend([series[-1]] * (env.max_steps + 1 - len(series)))
-    return coverage
+    return {
+        **coverage,
+        **{f"{sensor}_auc": float(np.trapezoid(coverage[sensor], dx=env.step_dt_s)) for sensor in ("camera", "lidar")},
+        "stalls": int(info["stalls"]), "goal_switches": int(info["goal_switches"]),
+    }
 
 
 def exploration_fraction(episode: TensorDictBase) -> torch.Tensor:

@@ -24,16 +24,12 @@ import torch
 
 from opere_rl.data import load_dataset
 from opere_rl.errors import OpereError
+from tests.test_recipe_opere import TINY as RECIPE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "opere_mc_td.py"
-#: One environment, one seed, everything tiny: every stage runs, in ~20 s of CPU.
-TINY = [
-    "envs=[corridor]", "num_seeds=1", "workers=1", "threads=1", "progress=false",
-    "data.train_episodes=1", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
-    "model.hidden=16", "train.epochs=1", "train.batch_size=4", "baselines.bc_epochs=2",
-    "regret.per_episode=2", "regret.rollouts=1", "regret.horizon=3", "regret.min_margin=0.0", "closed_loop.steps=4",
-]
+#: The recipe tests' tiny config (they keep it in step with the recipe), on one environment and one seed.
+TINY = [o for o in RECIPE_TINY if not o.startswith(("envs=", "num_seeds=", "workers="))] + ["envs=[corridor]", "num_seeds=1", "workers=1"]
 KILLS_RECIPE = int(os.environ.get("OPERE_KILLS_RECIPE", "10"))
 KILLS_INGEST = int(os.environ.get("OPERE_KILLS_INGEST", "5"))
 SEED = int(os.environ.get("OPERE_KILL_SEED", "15"))
@@ -171,31 +167,35 @@ def comparable(results: dict) -> dict:
 
 def test_recipe_killed_at_random_moments_resumes_to_the_same_results(tmp_path: Path) -> None:
     """A chain of runs on one output_dir, each SIGKILLed at a random moment, then one run to the end: the
-    results.json of an uninterrupted run. The moments: gaps between sorted uniform points of the run's
-    work time, each after the time a re-run needs to reach where the last one stopped (measured)."""
+    results.json of an uninterrupted run. The moments: the start-up time (imports; ``--cfg job`` runs only
+    that) plus gaps between sorted uniform points of an uninterrupted run's remaining time, so the kills
+    fall all over the stages (a killed stage starts over: the chain rarely finishes before its last kill;
+    where a run does, the next kills fall in re-runs of the finished folder, which rewrite results.json)."""
     status, stderr, seconds = run(recipe(tmp_path / "reference"))
     assert status == 0, stderr[-2000:]
     expected = comparable(json.loads((tmp_path / "reference" / "results.json").read_text()))
-    status, stderr, resume_s = run(recipe(tmp_path / "reference"))  # everything done: only loads and reports
+    status, stderr, startup_s = run([*recipe(tmp_path / "probe"), "--cfg", "job"])
     assert status == 0, stderr[-2000:]
-    assert comparable(json.loads((tmp_path / "reference" / "results.json").read_text())) == expected
 
     rng = random.Random(SEED)
     out = tmp_path / "killed"
-    kills, finished, progress = [], 0, []
-    for gap in kill_moments(KILLS_RECIPE, max(seconds - resume_s, 1.0), rng):
-        delay = rng.uniform(0.5, 1.0) * resume_s + gap
+    kills, finished, progress, rerun_s = [], 0, [], None
+    for gap in kill_moments(KILLS_RECIPE, 0.9 * max(seconds - startup_s, 1.0), rng):
+        delay = startup_s + gap if rerun_s is None else rng.uniform(startup_s, rerun_s)
+        started = time.perf_counter()
         while not kill_after(recipe(out), delay):  # it finished first: kill a re-run of the finished folder instead
             finished += 1
-            assert finished <= KILLS_RECIPE, f"runs keep finishing before their kill: {kills}"
-            delay = rng.uniform(0.1, 1.0) * resume_s
+            assert finished <= 3, f"runs keep finishing before their kill: {kills}"
+            rerun_s = time.perf_counter() - started
+            delay, started = rng.uniform(startup_s, rerun_s), time.perf_counter()
         kills.append(round(delay, 1))
         assert_nothing_half_written(out, f"recipe kill {len(kills)} after {delay:.1f} s (OPERE_KILL_SEED={SEED})")
         progress.append(len(visible_files(out)) if out.exists() else 0)
     status, stderr, _ = run(recipe(out))
     assert status == 0, stderr[-2000:]
     resumed = comparable(json.loads((out / "results.json").read_text()))
-    context = f"kills after {kills} s (files present at each: {progress}; runs that finished first: {finished}; seed {SEED})"
+    context = (f"kills after {kills} s (start-up {startup_s:.1f} s, run {seconds:.1f} s; files present at each: {progress}; "
+               f"runs that finished first: {finished}; OPERE_KILL_SEED={SEED})")
     assert resumed == expected, context
     assert len(kills) == KILLS_RECIPE and len(set(progress)) >= min(3, KILLS_RECIPE), context  # spread over the run
     print(context)  # shown with pytest -s

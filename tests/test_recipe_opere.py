@@ -1,5 +1,6 @@
-"""recipes/opere_mc_td.py end to end on a tiny config: the results.json shape, tables recomputed
-from the saved predictions, resume at the first unfinished stage, same seed → same results, bad input."""
+"""recipes/opere_mc_td.py end to end on a tiny config: the results.json shape, tables and intervals
+recomputed from the saved predictions, world splits, resume at the first unfinished stage, same
+seed → same results, bad input."""
 
 from __future__ import annotations
 
@@ -17,13 +18,17 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 TINY = [
-    "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false",
-    "data.train_episodes=1", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
+    "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false", "worlds.train=2", "kth.plans=[50052751]",
+    "data.train_episodes=1", "data.validation_episodes=1", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
+    "online.lr=[0.0,1.0e-4]",
     "model.hidden=16", "train.epochs=1", "train.batch_size=4", "baselines.bc_epochs=2",
     "regret.per_episode=2", "regret.rollouts=1", "regret.horizon=3", "regret.min_margin=0.0", "closed_loop.steps=4",
 ]
-METHODS = ["IS", "FQE", "DICE", "Ours"]
-PLANNERS = ["Frontier", "IS", "FQE", "DICE", "Ours"]
+METHODS = ["IS", "FQE", "DICE", "Ours", "Time-only", "Coverage-only"]
+PLANNERS = ["Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours"]
+PICKERS = [*PLANNERS, "Time-only", "Coverage-only"]
+ABLATIONS = ["w/o TD", "w/ TD", "single network", "Time-only", "Coverage-only"]
+LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls"]
 
 
 def run_recipe(output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -46,51 +51,102 @@ def is_stat(value) -> bool:
     return isinstance(value, list) and len(value) == 2 and all(isinstance(v, float) and math.isfinite(v) for v in value)
 
 
+def is_interval(cell: dict, stat: list) -> bool:
+    """{"mean", "ci": [lo, hi]} beside [mean, std]: the same mean, a finite ordered interval."""
+    low, high = cell["ci"]
+    return cell["mean"] == pytest.approx(stat[0], abs=1e-5) and math.isfinite(low) and low <= high
+
+
+def load_stage(path: Path):
+    return torch.load(path, weights_only=True)  # stage outputs never need pickle
+
+
 def test_results_have_the_papers_table_shape(first_run: Path) -> None:
     results = json.loads((first_run / "results.json").read_text())
-    assert set(results) == {"table1", "table2", "table3", "table4", "config", "seconds"}
-    for table in ("table1", "table2", "table3", "table4"):
+    tables = {"table1", "table2", "table3", "table4", "table1_kth", "table3_kth"}
+    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds"}
+    for table in tables:
         assert list(results[table]) == ["corridor", "cave"]
     for env in ("corridor", "cave"):
-        assert list(results["table1"][env]) == METHODS
-        assert all(is_stat(results["table1"][env][m][k]) for m in METHODS for k in ("nrmse", "r2"))
-        assert list(results["table2"][env]) == PLANNERS
-        assert all(is_stat(results["table2"][env][p]) and 0 <= results["table2"][env][p][0] <= 1 for p in PLANNERS)
-        assert list(results["table3"][env]) == PLANNERS
-        for p in PLANNERS:
-            for sensor in ("camera", "lidar"):
-                stat = results["table3"][env][p][sensor]
-                assert is_stat(stat) and 0 < stat[0] <= 1
-        assert list(results["table4"][env]) == ["w/o TD", "w/ TD", "single network"]
+        for table, rows in (("table1", METHODS), ("table1_kth", METHODS), ("table4", ABLATIONS)):
+            assert list(results[table][env]) == rows
+            for m in rows:
+                for k in ("nrmse", "r2"):
+                    assert is_stat(results[table][env][m][k]) and is_interval(results[table][env][m][f"{k}_ci"], results[table][env][m][k])
+        assert list(results["table2"][env]) == PICKERS
+        for p in PICKERS:
+            cell = results["table2"][env][p]
+            assert is_stat(cell["regret"]) and 0 <= cell["regret"][0] <= 1 and is_interval(cell["regret_ci"], cell["regret"])
+        for table in ("table3", "table3_kth"):
+            assert list(results[table][env]) == PLANNERS
+            for p in PLANNERS:
+                for key in LOOP:
+                    assert is_stat(results[table][env][p][key]) and is_interval(results[table][env][p][f"{key}_ci"], results[table][env][p][key])
+                assert 0 < results[table][env][p]["lidar"][0] <= 1 and results[table][env][p]["stalls"][0] >= 0
+        for claim, per_env in results["claims"].items():
+            assert per_env[env]["verdict"] in ("holds", "does not hold", "cannot tell"), claim
     assert results["config"]["data"]["gamma"] == 0.9 and results["seconds"] > 0
     for name in ("results.md", "figures/value_vs_exploration.png", "figures/closed_loop_coverage.png", ".hydra/config.yaml"):
         assert (first_run / name).is_file(), name
     assert any((first_run / "logs").rglob("*.csv"))
-    assert "## Do the paper's claims hold here?" in (first_run / "results.md").read_text()
+    assert "## Claims" in (first_run / "results.md").read_text()
+
+
+def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Path) -> None:
+    results = json.loads((first_run / "results.json").read_text())
+    seen: dict[str, set] = {"train": set(), "validation": set(), "test": set()}
+    for env in ("corridor", "cave"):
+        for worlds, tuned in zip(results["worlds"][env], results["tuning"][env]):
+            assert len(worlds["train"]) == 2 and worlds["kth"] == "50052751"
+            for split in seen:
+                seen[split] |= set(worlds[split])
+            scores = tuned["validation_nrmse_by_online_lr"]
+            assert set(scores) == {"0.0", "0.0001"} and tuned["online_lr"] == float(min(scores, key=scores.get))
+            assert set(tuned["epochs"]) == {"Ours", "single network"} and all(1 <= e <= 1 for e in tuned["epochs"].values())
+    assert not (seen["train"] & seen["test"]) and not (seen["train"] & seen["validation"]) and not (seen["validation"] & seen["test"])
 
 
 def test_tables_recomputed_from_the_saved_predictions(first_run: Path) -> None:
-    """Second path: NRMSE, R² and regret by hand (numpy) from each run's stage files, then mean and sample std."""
+    """Second path: NRMSE, R², regret and LiDAR AUC by hand (numpy) from each run's stage files, then mean and
+    sample std; the NRMSE interval by resampling seeds and then episodes, and the verdict from the paired interval."""
+    from opere_rl.metrics import bootstrap_interval
+
     results = json.loads((first_run / "results.json").read_text())
     for env in ("corridor", "cave"):
-        nrmses, r2s, regrets = [], [], []
+        nrmses, r2s, regrets, aucs, groups, diffs = [], [], [], [], [], []
         for seed in (0, 1):
             run = first_run / "runs" / env / f"seed_{seed}"
-            p = torch.load(run / "predictions.pt", weights_only=False)
-            pred, truth = p["Ours"].double().numpy(), p["truth"].double().numpy()
+            p = load_stage(run / "predictions.pt")
+            pred, truth, base = p["Ours"].double().numpy(), p["truth"].double().numpy(), p["Time-only"].double().numpy()
+            episode = p["episode"].numpy()
             rmse = np.sqrt(np.mean((pred - truth) ** 2))
             nrmses.append(rmse / (truth.max() - truth.min()))
             r2s.append(1 - np.sum((pred - truth) ** 2) / np.sum((truth - truth.mean()) ** 2))
+            groups.append([(pred[episode == e], truth[episode == e], base[episode == e]) for e in np.unique(episode)])
             regret = json.loads((run / "regret.json").read_text())
             regrets.append(np.mean(np.array(regret["picks"]["FQE"]) != np.array(regret["expert"])))
+            lidar = np.array(json.loads((run / "closed_loop.json").read_text())["Ours"]["lidar"])
+            aucs.append(0.5 * np.sum((lidar[1:] + lidar[:-1]) / 2))
         for stat, values in ((results["table1"][env]["Ours"]["nrmse"], nrmses), (results["table1"][env]["Ours"]["r2"], r2s),
-                             (results["table4"][env]["w/ TD"]["nrmse"], nrmses), (results["table2"][env]["FQE"], regrets)):
+                             (results["table4"][env]["w/ TD"]["nrmse"], nrmses), (results["table2"][env]["FQE"]["regret"], regrets),
+                             (results["table3"][env]["Ours"]["lidar_auc"], aucs)):
             np.testing.assert_allclose(stat, [np.mean(values), np.std(values, ddof=1)], atol=1e-5)
+
+        def by_hand(units, column=0):
+            pred, truth = np.concatenate([u[column] for u in units]), np.concatenate([u[1] for u in units])
+            return float(np.sqrt(np.mean((pred - truth) ** 2)) / (truth.max() - truth.min())) if truth.max() > truth.min() else None
+
+        np.testing.assert_allclose(results["table1"][env]["Ours"]["nrmse_ci"]["ci"], bootstrap_interval(groups, by_hand), atol=1e-5)
+        claim = results["claims"]["Ours predicts better than Time-only (NRMSE)"][env]
+        difference = bootstrap_interval(groups, lambda u: None if by_hand(u) is None else by_hand(u) - by_hand(u, 2))
+        np.testing.assert_allclose(claim["nrmse_difference"]["ci"], difference, atol=1e-5)
+        expected = "holds" if difference[1] < 0 else "does not hold" if difference[0] > 0 else "cannot tell"
+        assert claim["verdict"] == expected
 
 
 def test_resume_reruns_only_unfinished_stages_and_same_seed_same_results(first_run: Path, tmp_path: Path) -> None:
     run = first_run / "runs" / "cave" / "seed_1"
-    kept = {path: path.stat().st_mtime_ns for path in (run / "predictions.pt", run / "checkpoints" / "ours.pt", run / "decisions.pt")}
+    kept = {path: path.stat().st_mtime_ns for path in (run / "predictions.pt", run / "checkpoints" / "ours.pt", run / "decisions.pt", run / "tuning.json")}
     before = json.loads((first_run / "results.json").read_text())
     (run / "closed_loop.json").unlink()  # as if interrupted during the closed-loop stage
     (first_run / "results.json").unlink()
@@ -103,7 +159,7 @@ def test_resume_reruns_only_unfinished_stages_and_same_seed_same_results(first_r
     assert fresh.returncode == 0, fresh.stderr[-3000:]
     again = json.loads((tmp_path / "again" / "results.json").read_text())
     for other in (resumed, again):
-        for table in ("table1", "table2", "table3", "table4"):
+        for table in ("table1", "table2", "table3", "table4", "table1_kth", "table3_kth", "claims", "tuning"):
             assert other[table] == before[table], table
 
 
@@ -125,5 +181,5 @@ def test_runs_under_torchrun_with_two_ranks(tmp_path: Path) -> None:
     results = json.loads((out / "results.json").read_text())
     assert list(results["table1"]) == ["cave"] and all(is_stat(results["table1"]["cave"][m]["nrmse"]) for m in METHODS)
     assert sorted(p.name for p in (out / "runs" / "cave" / "seed_0" / "checkpoints").iterdir()) == [
-        "dice.pt", "fqe.pt", "is.pt", "ours.pt", "single.pt"]
+        "dice.pt", "fqe.pt", "is.pt", "ours.pt", "single.pt", "validation_curves.json"]
     assert result.stdout.count("results in") == 1  # only rank 0 reports

@@ -1,13 +1,14 @@
 # @package _global_
 # The paper's scale (Hu et al. 2023): 224 px images, 50 epochs, Adam lr 1e-4, γ = 1, N_V = 2,
-# 12 training episodes per environment. Hours on a CPU; meant for a GPU.
+# 12 training episodes per environment (6 in each of two training worlds). Hours on a CPU; meant for a GPU.
 num_seeds: 3
 env:
   camera_size: 224
   map_size: 224
   max_steps: 600
 data:
-  train_episodes: 12
+  train_episodes: 6
+  validation_episodes: 2
   test_episodes: 3
   gamma: 1.0
 model:
