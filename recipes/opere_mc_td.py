@@ -142,7 +142,8 @@ class Run:
     def models(self, train, validation):
         cfg, training = self.cfg, U.budget(self.cfg.train)
         seed = U.stage_seed(self.env_name, self.seed, "models")
-        curves: dict[str, list[float]] = {}
+        curves_path = self.dir / "checkpoints" / "validation_curves.json"
+        curves: dict[str, list[float]] = U.load(curves_path) if curves_path.exists() else {}  # an interrupted run's
 
         def fitted(name: str, build, fit):
             module = build()
@@ -157,7 +158,11 @@ class Run:
             return module.eval()
 
         def mc(name: str):
-            return lambda v: curves.__setitem__(name, U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation))
+            def fit(v):
+                curves[name] = U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation)
+                if RANK == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
+                    U.save_atomic(curves, curves_path)
+            return fit
 
         m, b = cfg.model, cfg.baselines
         scale = U.target_scale(train.get(keys.MC_RETURN)[:])
@@ -168,8 +173,6 @@ class Run:
             "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed, scale), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
             "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed, scale), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
         }
-        if curves and RANK == 0:
-            U.save_atomic(curves, self.dir / "checkpoints" / "validation_curves.json")
         models.update(fit_baselines(train))
         return models
 

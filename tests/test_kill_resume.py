@@ -168,9 +168,10 @@ def comparable(results: dict) -> dict:
 def test_recipe_killed_at_random_moments_resumes_to_the_same_results(tmp_path: Path) -> None:
     """A chain of runs on one output_dir, each SIGKILLed at a random moment, then one run to the end: the
     results.json of an uninterrupted run. The moments: the start-up time (imports; ``--cfg job`` runs only
-    that) plus gaps between sorted uniform points of an uninterrupted run's remaining time, so the kills
-    fall all over the stages (a killed stage starts over: the chain rarely finishes before its last kill;
-    where a run does, the next kills fall in re-runs of the finished folder, which rewrite results.json)."""
+    that) plus gaps between sorted uniform points of an uninterrupted run's remaining time, summed over
+    the kills since one last left a new file in the folder (a killed stage starts over: so a stage longer
+    than a gap still finishes, and the kills fall all over the stages). Where a run finishes before its
+    kill, the next kills fall in re-runs of the finished folder (which rewrite results.json)."""
     status, stderr, seconds = run(recipe(tmp_path / "reference"))
     assert status == 0, stderr[-2000:]
     expected = comparable(json.loads((tmp_path / "reference" / "results.json").read_text()))
@@ -179,9 +180,10 @@ def test_recipe_killed_at_random_moments_resumes_to_the_same_results(tmp_path: P
 
     rng = random.Random(SEED)
     out = tmp_path / "killed"
-    kills, finished, progress, rerun_s = [], 0, [], None
+    kills, finished, progress, rerun_s, budget = [], 0, [0], None, 0.0
     for gap in kill_moments(KILLS_RECIPE, 0.9 * max(seconds - startup_s, 1.0), rng):
-        delay = startup_s + gap if rerun_s is None else rng.uniform(startup_s, rerun_s)
+        budget += gap  # the work since the last kill that left a new file: a stage longer than one gap gets to finish
+        delay = startup_s + budget if rerun_s is None else rng.uniform(startup_s, rerun_s)
         started = time.perf_counter()
         while not kill_after(recipe(out), delay):  # it finished first: kill a re-run of the finished folder instead
             finished += 1
@@ -191,11 +193,13 @@ def test_recipe_killed_at_random_moments_resumes_to_the_same_results(tmp_path: P
         kills.append(round(delay, 1))
         assert_nothing_half_written(out, f"recipe kill {len(kills)} after {delay:.1f} s (OPERE_KILL_SEED={SEED})")
         progress.append(len(visible_files(out)) if out.exists() else 0)
+        if progress[-1] > progress[-2]:
+            budget = 0.0
     status, stderr, _ = run(recipe(out))
     assert status == 0, stderr[-2000:]
     resumed = comparable(json.loads((out / "results.json").read_text()))
-    context = (f"kills after {kills} s (start-up {startup_s:.1f} s, run {seconds:.1f} s; files present at each: {progress}; "
+    context = (f"kills after {kills} s (start-up {startup_s:.1f} s, run {seconds:.1f} s; files present at each: {progress[1:]}; "
                f"runs that finished first: {finished}; OPERE_KILL_SEED={SEED})")
     assert resumed == expected, context
-    assert len(kills) == KILLS_RECIPE and len(set(progress)) >= min(3, KILLS_RECIPE), context  # spread over the run
+    assert len(kills) == KILLS_RECIPE and len(set(progress[1:])) >= min(3, KILLS_RECIPE), context  # spread over the run
     print(context)  # shown with pytest -s
