@@ -12,6 +12,7 @@ and coverage in closed loop. Writes results.json, results.md, figures/, logs/
 
 from __future__ import annotations
 
+import functools
 import logging
 import multiprocessing
 import os
@@ -149,7 +150,7 @@ class Run:
             module = build()
             path = self.dir / "checkpoints" / f"{name}.pt"
             if path.exists():
-                module.load_state_dict(torch.load(path, weights_only=True))
+                module.load_state_dict(U.load(path))  # a damaged or tampered checkpoint is an OpereError naming it
                 return module.eval()
             torch.manual_seed(seed)
             fit(module)  # under torchrun every rank trains (DDP), rank 0 saves
@@ -240,9 +241,14 @@ class Run:
         return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
                 "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
 
-    def scorers(self, models):
+    @functools.cached_property
+    def stride_m(self) -> float:
+        """Metres the robot drives in one cycle (the baselines' travel time to a candidate)."""
         env = self.env(self.worlds["test"][0])
-        stride = env.speed_mps * env.step_dt_s
+        return env.speed_mps * env.step_dt_s
+
+    def scorers(self, models):
+        stride = self.stride_m
         return {
             "Frontier": U.frontier_scorer(self.target),
             "Nearest-frontier": U.nearest_scorer(),
