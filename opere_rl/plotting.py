@@ -26,6 +26,9 @@ METHOD_COLOURS = {
     "FQE": "tab:green",
     "DICE": "tab:purple",
     "Frontier": "tab:gray",
+    "Nearest-frontier": "tab:olive",
+    "Time-only": "tab:orange",
+    "Coverage-only": "tab:cyan",
 }
 
 
