@@ -64,10 +64,11 @@ class ExplorationEnv(gym.Env):
     (:mod:`opere_rl.envs.goals`): ``stalls``, ``goal_switches``,
     ``progress_timeouts``, ``blacklisted``.
 
-    The goal guards of a frontier explorer hold: a viewpoint reached, not got
+    The goal guards of a frontier explorer hold: a goal reached, not got
     nearer to within a progress timeout, or found unreachable is blacklisted
-    for the episode and never offered again, and the candidate that continues
-    the goal being pursued carries ``current_goal`` = 1.
+    for the episode and never offered again, nor is a viewpoint where the
+    robot has been; the candidate that continues the goal being pursued is
+    always offered and carries ``current_goal`` = 1.
 
     Args:
         world: a :class:`World`, a procedural world's name ("corridor",
@@ -298,8 +299,8 @@ class ExplorationEnv(gym.Env):
 
     def _observe(self, *, remaining_m: float = np.inf, cannot_get_nearer: bool = False) -> dict[str, np.ndarray]:
         """The state's observation, after the goal guards have seen the cycle's outcome
-        (``remaining_m`` to the goal, whether it ``cannot_get_nearer``). Candidates near a
-        blacklisted viewpoint are masked; where no valid candidate is left near the robot,
+        (``remaining_m`` to the goal, whether it ``cannot_get_nearer``). Viewpoints near a
+        blacklisted goal or a visited pose are not offered; where none is left near the robot,
         candidates come from the whole map; the one continuing the current goal is always
         among them (first) and flagged."""
         sensors, guard = self._state["sensors"], self._state["guard"]
