@@ -70,7 +70,7 @@ def test_candidate_scores_are_the_head_on_state_and_candidate_features() -> None
     torch.manual_seed(0)
     net = CandidateScoreNet(hidden=8, inputs=("map_image",)).eval()
     images = torch.randint(0, 255, (2, 3, 32, 32), dtype=torch.uint8)
-    candidates = torch.randn(2, 5, 6) * torch.tensor([5.0, 5.0, 7.0, 3.0, 100.0, 1000.0])
+    candidates = torch.randn(2, 5, 7) * torch.tensor([5.0, 5.0, 7.0, 3.0, 100.0, 1000.0, 1.0])  # keys.CANDIDATE_FEATURES
     scores = net(images, candidates)
     assert scores.shape == (2, 5)
     state = net.encoders[0](images)  # a second path: the head on [state features, squashed candidate k]
