@@ -281,7 +281,7 @@ def train_mc(
             log(epoch, metrics)
         if validation is not None:
             scores.append(validation_nrmse(value, validation))
-            if scores[-1] <= min(scores):
+            if len(scores) == 1 or scores[-1] < min(scores[:-1]):  # the first best epoch, as the tuning record reports
                 best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
 
     train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"])
