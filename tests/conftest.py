@@ -1,4 +1,4 @@
-"""Shared fixtures: the real data beside the checkout (``../shared/data``)."""
+"""Shared fixtures: the real data beside the checkout (``../shared/data``), one torch thread for small-tensor modules."""
 
 from __future__ import annotations
 
@@ -7,7 +7,17 @@ from pathlib import Path
 
 import pytest
 
+from opere_rl.training import torch_threads
+
 SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch's intra-op threads at 1 for a module of small-tensor tests (two threads spin-wait against
+    each other on a busy 2-core machine: 50x slower seen); restored after."""
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="session")

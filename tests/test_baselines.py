@@ -27,13 +27,7 @@ from tests.test_ope import MDPS, POLICIES, exact_value, sample_episodes, target_
 B, K = 6, 4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: torch's intra-op threads cost more than they save here."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def q_network(dropout: float = 0.0) -> TensorDictModule:

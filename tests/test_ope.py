@@ -164,13 +164,7 @@ def run(name: str, method: str, n_episodes: int, seed: int, *, on_policy: bool =
     return result, exact_value(mdp, target)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: torch's intra-op threads cost more than they save here (50x on a busy 2-core machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --- the pure functions ---------------------------------------------------------------------------

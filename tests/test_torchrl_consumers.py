@@ -24,13 +24,7 @@ PX, B, T, K = 32, 2, 3, 4
 GAMMA, LMBDA = 0.9, 0.8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny convolutions: one thread (two spin-wait against each other on a busy 2-core machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def default_value(**kwargs) -> MinEnsembleValue:
