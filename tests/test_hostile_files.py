@@ -26,6 +26,7 @@ from opere_rl.errors import OpereError
 from opere_rl.io import ros2_msgs
 from opere_rl.io.mcap import TopicMap, iter_sensor_stream, list_topics
 from opere_rl.io.stream import CameraFrame, LaserScan, PointCloud, Pose2D
+from tests.images import png_declaring
 from tests.memory import HAS_PROC, NEEDS_PROC, RSS_MB_SOURCE
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -350,21 +351,6 @@ def with_pose(topic: str, type_name: str, payload: bytes) -> list[tuple[str, str
     return [("/odom", ros2_msgs.ODOMETRY, odom_payload(0)), (topic, type_name, payload)]
 
 
-def png(width: int, height: int) -> bytes:
-    """A 2x2 PNG whose header is rewritten to declare ``width`` x ``height`` (its CRC fixed)."""
-    import io
-    import zlib
-
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.new("RGB", (2, 2)).save(buffer, format="PNG")
-    data = bytearray(buffer.getvalue())
-    struct.pack_into(">II", data, 16, width, height)
-    struct.pack_into(">I", data, 29, zlib.crc32(bytes(data[12:29])))
-    return bytes(data)
-
-
 def jpeg(width: int, height: int) -> bytes:
     """A 16x16 JPEG whose frame header is rewritten to declare ``width`` x ``height``."""
     import io
@@ -438,10 +424,10 @@ TF = TopicMap(scan=None, odom=None, tf="/tf", fixed_frame="map", base_frame="bas
 
 #: case -> (messages, topics, what the error says)
 PAYLOADS = {
-    "PNG declaring 40,000 x 40,000 pixels": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(40_000, 40_000))), CAMERA, "over the 64000000-pixel limit"),
-    "PNG declaring 10,000 x 10,000 pixels (Pillow only warns)": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(10_000, 10_000))), CAMERA, "image of 10000x10000 pixels, over the 64000000-pixel limit"),
+    "PNG declaring 40,000 x 40,000 pixels": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png_declaring(40_000, 40_000))), CAMERA, "over the 64000000-pixel limit"),
+    "PNG declaring 10,000 x 10,000 pixels (Pillow only warns)": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png_declaring(10_000, 10_000))), CAMERA, "image of 10000x10000 pixels, over the 64000000-pixel limit"),
     "JPEG declaring 40,000 x 40,000 pixels": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(jpeg(40_000, 40_000))), CAMERA, "over the 64000000-pixel limit"),
-    "PNG declaring 3 x 3 with 2 x 2 of data": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(3, 3))), CAMERA, "undecodable compressed image"),
+    "PNG declaring 3 x 3 with 2 x 2 of data": (with_pose("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png_declaring(3, 3))), CAMERA, "undecodable compressed image"),
     "raw image 4 x 4 rgb8 with 2 x 2 of data": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(4, 4, bytes(12))), CAMERA, "image data of 12 bytes is not 4 rows of step"),
     "raw image with more data than rows x step": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(2, 2, bytes(13))), CAMERA, "image data of 13 bytes is not 2 rows"),
     "raw image 0 x 0": (with_pose("/camera", ros2_msgs.IMAGE, raw_image(0, 0, b"")), CAMERA, "image of 0x0 pixels is empty"),
@@ -475,7 +461,7 @@ def test_the_payload_builders_make_valid_messages_when_left_alone(tmp_path):
     """The patched builders start from valid payloads: untouched, each decodes."""
     messages = [
         ("/odom", ros2_msgs.ODOMETRY, odometry(1.5)),
-        ("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png(2, 2))),
+        ("/camera", ros2_msgs.COMPRESSED_IMAGE, compressed(png_declaring(2, 2))),
         ("/scan", ros2_msgs.LASER_SCAN, laser(5)),
         ("/tf", ros2_msgs.TF_MESSAGE, tf(("map", "odom", 1.0), ("odom", "base_link", 2.0))),
     ]

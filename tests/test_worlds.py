@@ -13,6 +13,7 @@ from scipy import ndimage
 
 from opere_rl.envs import GENERATORS, World, make_world
 from opere_rl.errors import OpereError
+from tests.images import png_declaring
 
 EIGHT = np.ones((3, 3), dtype=bool)
 
@@ -231,29 +232,13 @@ def test_bad_yaml_raises_opere_error(tmp_path, yaml_text, message):
     assert str(caught.value).startswith(str(tmp_path))  # names the YAML (or the image it names)
 
 
-def png_declaring(width: int, height: int) -> bytes:
-    """A 2x2 grey PNG whose header is rewritten to declare ``width`` x ``height`` (its CRC fixed)."""
-    import io
-    import struct
-    import zlib
-
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.new("L", (2, 2)).save(buffer, format="PNG")
-    data = bytearray(buffer.getvalue())
-    struct.pack_into(">II", data, 16, width, height)
-    struct.pack_into(">I", data, 29, zlib.crc32(bytes(data[12:29])))
-    return bytes(data)
-
-
 @pytest.mark.parametrize(
     "suffix, content, message",
     [
         (".pgm", b"P5\n1000000 1000000\n255\n" + bytes(1000), "map of 1000000×1000000 cells, over the 64000000-cell limit"),
         (".pgm", b"P2\n1000000 1000000\n255\n0 0 0\n", "map of 1000000×1000000 cells, over the 64000000-cell limit"),
-        (".png", png_declaring(1_000_000, 1_000_000), "map image over the 64000000-cell limit"),
-        (".png", png_declaring(9000, 9000), "map of 9000×9000 cells, over the 64000000-cell limit"),  # Pillow only warns
+        (".png", png_declaring(1_000_000, 1_000_000, "L"), "map image over the 64000000-cell limit"),
+        (".png", png_declaring(9000, 9000, "L"), "map of 9000×9000 cells, over the 64000000-cell limit"),  # Pillow only warns
     ],
 )
 def test_floor_plans_declaring_huge_sizes_are_refused_before_reading(tmp_path, suffix, content, message):
