@@ -198,7 +198,6 @@ def candidate_viewpoints(
     large), to share it with the map image. Viewpoints that ``keep`` rules
     out (e.g. a planner's blacklist) are dropped before the K are chosen;
     those ``first`` marks (e.g. the goal being pursued) come before the rest.
-    
 
     Returns:
         candidates float32 [K, F] with features in

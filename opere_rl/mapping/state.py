@@ -149,7 +149,9 @@ class ExplorationMapper:
         grid = self.grid
         return np.array([np.count_nonzero(grid.camera_seen), np.count_nonzero(grid.lidar_seen), len(self.objects)], dtype=np.float32)
 
-    def observation(self, pose: Pose2D, *, candidates: bool = True, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None) -> dict[str, np.ndarray]:
+    def observation(
+        self, pose: Pose2D, *, candidates: bool = True, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None
+    ) -> dict[str, np.ndarray]:
         """The map part of a state at ``pose``: ``pose``, ``coverage``,
         ``map_image`` uint8 [3, M, M] and, with ``candidates``, ``candidates``
         float32 [K, F] and ``candidate_mask`` bool [K] (a logged decision may
