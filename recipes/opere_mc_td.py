@@ -143,8 +143,7 @@ class Run:
     def models(self, train, validation):
         cfg, training = self.cfg, U.budget(self.cfg.train)
         seed = U.stage_seed(self.env_name, self.seed, "models")
-        curves_path = self.dir / "checkpoints" / "validation_curves.json"
-        curves: dict[str, list[float]] = U.load(curves_path) if curves_path.exists() else {}  # an interrupted run's
+        curves = self.validation_curves()  # an interrupted run's
 
         def fitted(name: str, build, fit):
             module = build()
@@ -162,7 +161,7 @@ class Run:
             def fit(v):
                 curves[name] = U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation)
                 if RANK == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
-                    U.save_atomic(curves, curves_path)
+                    U.save_atomic(curves, self.curves_path)
             return fit
 
         m, b = cfg.model, cfg.baselines
@@ -177,6 +176,14 @@ class Run:
         models.update(fit_baselines(train))
         return models
 
+    @property
+    def curves_path(self) -> Path:
+        return self.dir / "checkpoints" / "validation_curves.json"
+
+    def validation_curves(self) -> dict[str, list[float]]:
+        """The validation NRMSE per epoch of each early-stopped model trained so far ({} before any)."""
+        return U.load(self.curves_path) if self.curves_path.exists() else {}
+
     def adapter(self, value, lr: float) -> OnlineTDAdapter:
         o = self.cfg.online
         return OnlineTDAdapter(value, lr=lr, gamma=self.cfg.data.gamma, updates_per_step=o.updates_per_step)
@@ -189,8 +196,7 @@ class Run:
             for lr in self.cfg.online.lr:
                 value = U.online_predictions(self.adapter(models["Ours"], lr), episodes, f"validation: online lr {lr:g}")["value"]
                 scores[str(lr)] = nrmse(value, truth)
-        curves_path = self.dir / "checkpoints" / "validation_curves.json"
-        curves = U.load(curves_path) if curves_path.exists() else {}
+        curves = self.validation_curves()
         return {"online_lr": float(min(scores, key=scores.get)), "validation_nrmse_by_online_lr": scores,
                 "epochs": {name: int(np.argmin(c)) + 1 for name, c in curves.items() if c}}
 
