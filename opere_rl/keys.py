@@ -18,6 +18,7 @@ ACTION_LOG_PROB = "action_log_prob"  # float32 []: behaviour log-probability
 EPISODE = "episode"  # int64 []
 STEP = "step"  # int64 []
 STAMP = "stamp"  # float64 []: log time of the step (s), where the reader was asked to keep it
+TIME_LEFT = "time_left"  # float32 [1]: decision steps left in the mission budget (0 at its end), at s and under "next"
 OBSERVATION = "observation"  # generic (non-exploration) state
 
 NEXT = "next"

@@ -32,7 +32,7 @@ import numpy as np
 import opere_mc_td_utils as U
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
-from opere_rl.data import load_dataset
+from opere_rl.data import load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
 from opere_rl.envs.simulate import simulate_dataset
 from opere_rl.errors import OpereError, run_command
@@ -124,7 +124,8 @@ class Run:
         if RANK == 0 and not folder.exists():
             simulate_dataset(self.env(world), policy, folder, episodes=episodes, seed=sim_seed, gamma=self.cfg.data.gamma, progress=self.cfg.progress)
         barrier()
-        return U.with_target_probs(load_dataset(folder / "dataset").storage[:], self.target)
+        data = with_time_left(load_dataset(folder / "dataset").storage[:], self.cfg.env.max_steps)
+        return U.with_target_probs(data, self.target)
 
     def datasets(self) -> dict:
         """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
@@ -164,11 +165,11 @@ class Run:
                     U.save_atomic(curves, self.curves_path)
             return fit
 
-        m, b = cfg.model, cfg.baselines
+        m, b, horizon = cfg.model, cfg.baselines, cfg.env.max_steps
         scale = U.target_scale(train.get(keys.MC_RETURN)[:])
         models = {
-            "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed), mc("Ours")),
-            "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed), mc("single network")),
+            "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed, horizon), mc("Ours")),
+            "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed, horizon), mc("single network")),
             "IS": fitted("is", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_is(v, train, m, training, b, seed, self.log("IS"))),
             "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed, scale), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
             "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed, scale), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
@@ -198,7 +199,7 @@ class Run:
                 scores[str(lr)] = nrmse(value, truth)
         curves = self.validation_curves()
         return {"online_lr": float(min(scores, key=scores.get)), "validation_nrmse_by_online_lr": scores,
-                "epochs": {name: int(np.argmin(c)) + 1 for name, c in curves.items() if c}}
+                "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
 
     def decisions(self, episodes):
         """The branching decision points of the test world's episodes, with the expert's choice (rollouts)."""
@@ -208,7 +209,7 @@ class Run:
         """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
         and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
         with torch_threads(1):
-            ours = U.online_predictions(self.adapter(models["Ours"], lr), episodes, "Ours: online TD(0)", points)
+            ours = U.online_predictions(self.adapter(models["Ours"], lr), episodes, "Ours: online TD(0)", points, self.stride_m)
             single = U.online_predictions(self.adapter(models["single network"], lr), episodes, "single network: online TD(0)")
         offline = U.ensemble_predictions(models["Ours"], data)
         return {
@@ -258,7 +259,7 @@ class Run:
         return {
             "Frontier": U.frontier_scorer(self.target),
             "Nearest-frontier": U.nearest_scorer(),
-            "IS": U.value_scorer(models["IS"]),
+            "IS": U.value_scorer(models["IS"], stride),
             "FQE": U.q_scorer(models["FQE"]),
             "DICE": U.q_scorer(models["DICE"]),
             **{name: U.predictor_scorer(models[name], stride) for name in BASELINES},
@@ -268,18 +269,22 @@ class Run:
         """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online)."""
         env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
         seed = U.stage_seed("closed_loop", self.seed)
+        margin = self.cfg.closed_loop.hysteresis * self.return_std
         out = {}
         with torch_threads(1):
             for method in PLANNERS:
                 adapter = self.adapter(models["Ours"], lr) if method == "Ours" else None
-                scorer = U.value_scorer(adapter.module) if adapter is not None else scorers[method]
-                out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, desc=f"closed loop ({world}): {method}")
+                scorer = U.value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
+                hysteresis = None if method in ("Frontier", "Nearest-frontier") else margin  # those keep their goal themselves
+                out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
+                                            desc=f"closed loop ({world}): {method}")
         return out
 
     def run(self) -> dict:
         """All stages; returns this run's raw results."""
         started = time.perf_counter()
         sets = self.timed("data", self.datasets)
+        self.return_std = float(sets["train"].get(keys.MC_RETURN).std())  # the units of the planners' hysteresis
         models = self.timed("training", lambda: self.models(sets["train"], sets["validation"]))
         if RANK > 0:  # under torchrun the other ranks only help train
             return {}

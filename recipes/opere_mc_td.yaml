@@ -66,6 +66,7 @@ regret:
 
 closed_loop:
   steps: 60          # mission length (steps of 0.5 s), the same for every planner
+  hysteresis: 0.1    # learned planners keep their goal unless another scores this × the training returns' std higher (fixed a priori, not tuned)
 
 rollouts:            # only with ground_truth=rollouts
   stride: 10

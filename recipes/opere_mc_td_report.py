@@ -187,8 +187,12 @@ def _loop_claim(loops: list[dict], better: str, other: str) -> dict[str, Any]:
     return {"verdict": verdict(difference, lower_is_better=False), "lidar_auc_difference": difference}
 
 
+MIN_SEEDS_FOR_A_VERDICT = 2
+
+
 def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
-    """Each claim per environment: its verdict and the paired difference it rests on."""
+    """Each claim per environment: its verdict and the paired difference it rests on ("cannot tell"
+    from fewer than :data:`MIN_SEEDS_FOR_A_VERDICT` seeds, whatever the interval)."""
     out: dict[str, dict[str, dict]] = {}
     for env, runs in raw.items():
         kth_runs = [r for r in runs if "kth_predictions" in r]
@@ -207,6 +211,8 @@ def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
             if kth_runs:
                 entries[f"the value-guided planner covers more than {other} (LiDAR AUC, KTH plan)"] = _loop_claim([r["kth_closed_loop"] for r in kth_runs], "Ours", other)
         for name, entry in entries.items():
+            if len(runs) < MIN_SEEDS_FOR_A_VERDICT:  # an interval over one seed says nothing of the seed-to-seed noise
+                entry["verdict"] = "cannot tell"
             out.setdefault(name, {})[env] = entry
     return out
 

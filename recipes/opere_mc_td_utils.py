@@ -30,7 +30,10 @@ from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
-from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, candidate_score_module, eval_mode, set_output_scale
+from opere_rl.modules import (
+    DualEncoderValueNet, FiniteHorizonValueNet, MinEnsembleValue, candidate_score_module, eval_mode,
+    fit_time_baselines, set_output_scale, time_baseline_of,
+)
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, write_action_log_prob
 from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
@@ -198,13 +201,30 @@ def kth_plan(cfg, seed: int) -> str | None:
 
 
 # ---- models --------------------------------------------------------------------------------
-def value_ensemble(model_cfg, members: int, seed: int) -> MinEnsembleValue:
-    """The min-ensemble of DualEncoderValueNets (camera + map encoders per member)."""
+def value_ensemble(model_cfg, members: int, seed: int, horizon: int | None = None) -> MinEnsembleValue:
+    """The min-ensemble of value networks with camera + map encoders per member: finite-horizon
+    (:class:`~opere_rl.modules.FiniteHorizonValueNet`, reading ``time_left`` too) for a mission budget of
+    ``horizon`` steps, else the paper's :class:`~opere_rl.modules.DualEncoderValueNet` (images only)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
+        if horizon is None:
+            return MinEnsembleValue(
+                lambda: DualEncoderValueNet(hidden=model_cfg.hidden, pretrained=model_cfg.pretrained), num_members=members
+            )
         return MinEnsembleValue(
-            lambda: DualEncoderValueNet(hidden=model_cfg.hidden, pretrained=model_cfg.pretrained), num_members=members
+            lambda: FiniteHorizonValueNet(horizon, hidden=model_cfg.hidden, pretrained=model_cfg.pretrained),
+            num_members=members, in_keys=(*IMAGE_KEYS, keys.TIME_LEFT),
         )
+
+
+def fit_output_units(value: torch.nn.Module, data: TensorDictBase, target_key: str = keys.MC_RETURN) -> None:
+    """Put ``value``'s outputs in the units of its regression targets ``data[target_key]``: a finite-horizon
+    network's time baseline b(τ) and residual scale (:func:`~opere_rl.modules.fit_time_baselines`), else the
+    targets' mean and std (:func:`target_scale`)."""
+    targets = data.get(target_key)[:]
+    if keys.TIME_LEFT in value.in_keys and fit_time_baselines(value, data.get(keys.TIME_LEFT)[:], targets):
+        return
+    set_output_scale(value, *target_scale(targets))
 
 
 def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True, scale: tuple[float, float] | None = None):
@@ -267,25 +287,31 @@ def train_mc(
 ) -> list[float]:
     """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units.
 
-    With ``validation`` data, early stopping on it: after each epoch the ensemble's NRMSE against
-    the validation episodes' MC returns is measured, and the weights of the best epoch are kept
-    (their BatchNorm statistics are the running ones of that epoch; the precise-BN pass at the end
-    of training counts only where the last epoch is the best). Returns the NRMSE per epoch ([] without).
+    With ``validation`` data, early stopping on it: the ensemble's NRMSE against the validation
+    episodes' MC returns is measured before training (epoch 0: for a finite-horizon value, its time
+    baseline alone) and after each epoch, and the weights of the best epoch are kept (their BatchNorm
+    statistics are the running ones of that epoch; the precise-BN pass at the end of training counts
+    only where the last epoch is the best). Returns the NRMSE per epoch, 0..epochs ([] without).
     """
-    set_output_scale(value, *target_scale(data.get(keys.MC_RETURN)[:]))
+    fit_output_units(value, data)
     scores: list[float] = []
     best: dict[str, Any] = {}
+
+    def score(epoch: int) -> None:
+        scores.append(validation_nrmse(value, validation))
+        if len(scores) == 1 or scores[-1] < min(scores[:-1]):  # the first best epoch, as the tuning record reports
+            best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
 
     def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
         if log is not None:
             log(epoch, metrics)
         if validation is not None:
-            scores.append(validation_nrmse(value, validation))
-            if len(scores) == 1 or scores[-1] < min(scores[:-1]):  # the first best epoch, as the tuning record reports
-                best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
+            score(epoch + 1)
 
+    if validation is not None:
+        score(0)
     train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"])
-    if best and best["epoch"] != training.epochs - 1:
+    if best and best["epoch"] != training.epochs:
         value.load_state_dict(best["state"])
     value.eval()
     return scores
@@ -357,13 +383,14 @@ def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tens
     return fqe_state_value(q, data.get(keys.TARGET_ACTION_PROBS), data.get(keys.CANDIDATE_MASK)[:])[:, 0]
 
 
-def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase], desc: str, points: list[dict] = ()) -> dict[str, Any]:
+def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase], desc: str, points: list[dict] = (),
+                       stride_m: float = 1.0) -> dict[str, Any]:
     """Algorithm 2 on each test episode: predict V(s_t), then a TD(0) update on (s_t, r_t, s_{t+1});
     the adapter resets to the offline weights at each episode's start.
 
     Returns ``value`` [N], ``members`` [N, E] and ``picks``: at each decision point
     (:func:`decision_points`), the candidate θ' picks then (adapted on the episode's
-    transitions before that step, never after).
+    transitions before that step, never after; :func:`value_scorer` with ``stride_m``).
     """
     wanted = {(p["episode"], p["step"]): i for i, p in enumerate(points)}
     values, members, picks = [], [], [None] * len(points)
@@ -374,7 +401,7 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
             for t in range(episode.shape[0]):
                 if (index, t) in wanted:
                     i = wanted[index, t]
-                    picks[i] = regret_picks([points[i]], value_scorer(adapter.module))[0]
+                    picks[i] = regret_picks([points[i]], value_scorer(adapter.module, stride_m))[0]
                 values.append(adapter.step(episode[t : t + 1]))
                 members.append(adapter.last_members)
                 bar.update()
@@ -403,13 +430,31 @@ def split_by_episode(data: TensorDictBase) -> list[TensorDictBase]:
 
 
 # ---- decisions: candidate scores ---------------------------------------------------------------
-def value_scorer(value: torch.nn.Module) -> Scorer:
-    """Scores = V(ŝ_k) of the states the candidates lead to (built from the known map)."""
+def travel_steps(candidates: np.ndarray, stride_m: float) -> torch.Tensor:
+    """float32 [K]: the decision steps to reach each candidate, ``ceil(distance / stride_m)``."""
+    distance = torch.from_numpy(np.asarray(candidates))[:, keys.CANDIDATE_FEATURES.index("distance")]
+    return torch.ceil(distance / stride_m).to(torch.float32)
+
+
+def value_scorer(value: MinEnsembleValue, stride_m: float) -> Scorer:
+    """Scores of the states ŝ_k the candidates lead to (built from the known map).
+
+    For a value reading ``time_left`` (the observation must carry it: τ), the score is
+    V(ŝ_k, τ_k) + b(τ) − b(τ_k): the value on arrival, τ_k = τ − :func:`travel_steps`, plus the
+    return the time baseline b expects on the way there. Otherwise V(ŝ_k).
+    """
+    baseline = time_baseline_of(value) if keys.TIME_LEFT in value.in_keys else None
 
     def score(observation: dict, lookahead: dict) -> np.ndarray:
         batch = TensorDict({k: torch.from_numpy(lookahead[k]) for k in IMAGE_KEYS}, batch_size=[len(lookahead[keys.MAP_IMAGE])])
         with torch.inference_mode(), eval_mode(value):
-            return value(batch).get(keys.STATE_VALUE)[:, 0].numpy()
+            if keys.TIME_LEFT not in value.in_keys:
+                return value(batch).get(keys.STATE_VALUE)[:, 0].numpy()
+            now = torch.as_tensor(np.asarray(observation[keys.TIME_LEFT], dtype=np.float32).reshape(1))
+            arrival = (now - travel_steps(observation[keys.CANDIDATES], stride_m)).clamp(min=0)[:, None]
+            batch.set(keys.TIME_LEFT, arrival)
+            on_the_way = baseline(now[:, None]) - baseline(arrival) if baseline is not None else 0.0
+            return (value(batch).get(keys.STATE_VALUE) + on_the_way)[:, 0].numpy()
 
     return Scorer(score, needs_lookahead=True)
 
@@ -463,6 +508,20 @@ def best_valid(scores: np.ndarray, mask: np.ndarray) -> int:
     return int(np.argmax(np.where(mask, scores, -np.inf)))
 
 
+CURRENT_GOAL = keys.CANDIDATE_FEATURES.index("current_goal")
+
+
+def keep_or_switch(scores: np.ndarray, observation: dict, margin: float) -> int:
+    """Hysteresis: the candidate that continues the current goal (feature ``current_goal``) unless the best
+    valid one beats its score by more than ``margin``; the best valid one where no goal is being pursued."""
+    mask = observation[keys.CANDIDATE_MASK]
+    best = best_valid(scores, mask)
+    current = np.flatnonzero(mask & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
+    if current.size and scores[best] - scores[current[0]] <= margin:
+        return int(current[0])
+    return best
+
+
 # ---- decision points and regret ------------------------------------------------------------------
 def replay_states(env: ExplorationEnv, seed: int, actions: torch.Tensor, steps: set[int]) -> dict[int, dict]:
     """Snapshots of an episode at ``steps``, replayed from ``env.reset(seed=seed)`` with its logged ``actions``."""
@@ -500,7 +559,7 @@ def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: i
             bar.update()
             if not expert.margin >= cfg.min_margin * abs(float(expert.values[expert.action])):
                 continue
-            observation = env.set_state(snapshots[t])
+            observation = with_mission_time(env.set_state(snapshots[t]), env.max_steps - t)
             observation[keys.STEP] = np.array(t)
             points.append({
                 "episode": index, "step": t, "expert": expert.action, "margin": expert.margin,
@@ -517,10 +576,12 @@ def regret_picks(points: list[dict], scorer: Scorer) -> list[int]:
 
 # ---- closed loop ---------------------------------------------------------------------------------
 def transition(observation: dict, next_observation: dict, reward: float, terminated: bool, truncated: bool) -> TensorDict:
-    """One real transition [1] with the value inputs at s and s', for the online TD(0) update."""
-    td = TensorDict({k: torch.from_numpy(observation[k])[None] for k in IMAGE_KEYS}, batch_size=[1])
+    """One real transition [1] with the value inputs at s and s' (images, and ``time_left`` where the
+    observations carry it), for the online TD(0) update."""
+    inputs = [k for k in (*IMAGE_KEYS, keys.TIME_LEFT) if k in observation]
+    td = TensorDict({k: torch.as_tensor(observation[k])[None] for k in inputs}, batch_size=[1])
     td[keys.NEXT] = TensorDict({
-        **{k: torch.from_numpy(next_observation[k])[None] for k in IMAGE_KEYS},
+        **{k: torch.as_tensor(next_observation[k])[None] for k in inputs},
         keys.REWARD: torch.tensor([[reward]], dtype=torch.float32),
         keys.DONE: torch.tensor([[terminated or truncated]]),
         keys.TERMINATED: torch.tensor([[terminated]]),
@@ -529,8 +590,16 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
     return td
 
 
-def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None, desc: str = "") -> dict[str, Any]:
-    """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate.
+def with_mission_time(observation: dict, time_left: int) -> dict:
+    """``observation`` with ``time_left`` (float32 [1], decision steps left in the mission) added."""
+    return {**observation, keys.TIME_LEFT: np.array([time_left], dtype=np.float32)}
+
+
+def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
+                hysteresis: float | None = None, desc: str = "") -> dict[str, Any]:
+    """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
+    (with ``hysteresis``, it keeps its current goal unless another scores that much higher:
+    :func:`keep_or_switch`). Observations carry the mission's ``time_left``.
 
     With ``adapter``, its module adapts online on every real transition (TD(0)) and
     is the one that scores. Returns the camera and LiDAR coverage fractions after each step
@@ -539,13 +608,16 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
     env's goal-guard counts at the end (``stalls``, ``goal_switches``).
     """
     observation, info = env.reset(seed=seed)
+    observation = with_mission_time(observation, env.max_steps)
     coverage = {"camera": [info["camera_coverage"]], "lidar": [info["lidar_coverage"]]}
     if adapter is not None:
         adapter.reset()
-    for _ in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
+    for t in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
         lookahead = env_candidate_states(env, observation) if scorer.needs_lookahead else None
-        action = best_valid(scorer.score(observation, lookahead), observation[keys.CANDIDATE_MASK])
+        scores = scorer.score(observation, lookahead)
+        action = best_valid(scores, observation[keys.CANDIDATE_MASK]) if hysteresis is None else keep_or_switch(scores, observation, hysteresis)
         next_observation, reward, terminated, truncated, info = env.step(action)
+        next_observation = with_mission_time(next_observation, env.max_steps - t - 1)
         coverage["camera"].append(info["camera_coverage"])
         coverage["lidar"].append(info["lidar_coverage"])
         if adapter is not None:

@@ -1,5 +1,5 @@
 """The offline dataset: memmap-backed TorchRL replay buffers of whole episodes, splits, samplers,
-and reading their rows without keeping them mapped."""
+and reading their rows without keeping them mapped, and the time left in a mission."""
 
 from opere_rl.data.dataset import (
     build_dataset,
@@ -11,6 +11,7 @@ from opere_rl.data.dataset import (
     split_episodes,
     transition_sampler,
 )
+from opere_rl.data.horizon import time_left, with_time_left
 from opere_rl.data.rows import gather_rows
 
 __all__ = [
@@ -22,5 +23,7 @@ __all__ = [
     "select_episodes",
     "slice_sampler",
     "split_episodes",
+    "time_left",
     "transition_sampler",
+    "with_time_left",
 ]

@@ -84,6 +84,8 @@ class DualEncoderValueNet(nn.Module):
             file; loaded into every encoder.
         hidden: width of the MLP's hidden layer.
         inputs: names of the image inputs (a subset such as ``("map_image",)`` works).
+        extra_features: width of a float ``extra`` input ``[..., extra_features]``
+            (e.g. the time left) concatenated to the image features; 0: none.
 
     Examples:
         >>> import torch
@@ -99,6 +101,7 @@ class DualEncoderValueNet(nn.Module):
         pretrained: Pretrained = False,
         hidden: int = 256,
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+        extra_features: int = 0,
     ):
         super().__init__()
         if not inputs:
@@ -108,15 +111,20 @@ class DualEncoderValueNet(nn.Module):
         self.encoders = nn.ModuleList(
             build_encoder(encoder, pretrained) for _ in self.inputs
         )
-        features = sum(e.out_features for e in self.encoders)
+        self.extra_features = extra_features
+        features = sum(e.out_features for e in self.encoders) + extra_features
         self.head = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
         self.output = OutputScale()
 
-    def forward(self, *images: torch.Tensor) -> torch.Tensor:
+    def forward(self, *images: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         if len(images) != len(self.inputs):
             raise TypeError(f"expected {len(self.inputs)} images {self.inputs}, got {len(images)}")
-        features = torch.cat([enc(img) for enc, img in zip(self.encoders, images)], dim=-1)
-        return self.output(self.head(features))
+        if (extra is None) != (self.extra_features == 0):
+            raise TypeError(f"expected an extra input of {self.extra_features} features, got {'none' if extra is None else list(extra.shape)}")
+        features = [enc(img) for enc, img in zip(self.encoders, images)]
+        if extra is not None:
+            features.append(extra.to(features[0].dtype))
+        return self.output(self.head(torch.cat(features, dim=-1)))
 
     def reset_parameters(self) -> None:
         """Fresh random head; fresh encoders too unless they hold pretrained weights."""

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from opere_rl.modules.horizon import TimeBaseline
 from opere_rl.modules.value import OutputScale
 
 #: Half-width of the default band in standard deviations of the training returns
@@ -37,11 +38,16 @@ class ValueBand:
     def from_output_scale(cls, module: nn.Module, k: float = DEFAULT_BAND_STDS) -> ValueBand | None:
         """``shift ± k · scale`` of the module's :class:`~opere_rl.modules.OutputScale` layers (the training
         returns' mean and std, as ``set_output_scale`` sets them), the widest over its members; ``None``
-        where it has none, or only identity ones (never set: nothing known of the returns)."""
+        where it has none, or only identity ones (never set: nothing known of the returns). A
+        finite-horizon module's scale is that of its residual around the time baseline b(τ): the band
+        then runs from ``min b − k · scale`` to ``max b + k · scale``."""
         scales = [m for m in module.modules() if isinstance(m, OutputScale)]
         if not scales or all(float(m.shift) == 0.0 and float(m.scale) == 1.0 for m in scales):
             return None
-        return cls(min(float(m.shift - k * m.scale) for m in scales), max(float(m.shift + k * m.scale) for m in scales))
+        baselines = [m.values for m in module.modules() if isinstance(m, TimeBaseline)]
+        floor = min(float(b.min()) for b in baselines) if baselines else 0.0
+        ceiling = max(float(b.max()) for b in baselines) if baselines else 0.0
+        return cls(floor + min(float(m.shift - k * m.scale) for m in scales), ceiling + max(float(m.shift + k * m.scale) for m in scales))
 
     def contains(self, values: torch.Tensor) -> bool:
         """Whether every entry of ``values`` is finite and inside the band."""

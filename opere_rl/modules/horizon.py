@@ -1,0 +1,156 @@
+"""A finite-horizon value: V(s, τ) = b(τ) + r(images, τ), and 0 with no time left.
+
+With a fixed mission budget most of the return still to come is "how much
+time is left"; :class:`TimeBaseline` b(τ) carries that part (the mean training
+return with τ steps left, fitted in closed form), and an image network learns
+only what the images add to it, its output layer starting at zero so that the
+untrained value *is* the time-only predictor. At τ ≤ 0 the value is exactly 0:
+the Monte-Carlo target, the TD target r + V(s′) at the mission's last step and
+the ground truth then agree on the end (terminal for the value, whatever
+gymnasium calls it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from opere_rl.keys import MAP_IMAGE, PIXELS
+from opere_rl.modules.encoders import Pretrained
+from opere_rl.modules.value import DualEncoderValueNet
+
+
+class TimeBaseline(nn.Module):
+    """b(τ): the mean training return with τ decision steps left.
+
+    ``values`` float32 [horizon + 1] holds b at τ = 0..horizon (b(0) = 0);
+    ``forward(τ)`` interpolates linearly between integer τ, holds b(horizon)
+    beyond it and gives 0 at τ ≤ 0. All zeros until :meth:`fit`.
+
+    Examples:
+        >>> import torch
+        >>> b = TimeBaseline(horizon=4).fit(torch.tensor([4.0, 3, 2, 1, 4, 2]), torch.tensor([8.0, 5, 3, 1, 6, 5]))
+        >>> b.values
+        tensor([0., 1., 4., 5., 7.])
+        >>> b(torch.tensor([[2.5], [9.0], [0.0]])).squeeze(-1)
+        tensor([4.5000, 7.0000, 0.0000])
+    """
+
+    def __init__(self, horizon: int):
+        super().__init__()
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 step, got {horizon}")
+        self.horizon = int(horizon)
+        self.register_buffer("values", torch.zeros(self.horizon + 1))
+
+    @torch.no_grad()
+    def fit(self, time_left: torch.Tensor, returns: torch.Tensor) -> TimeBaseline:
+        """Per integer τ (rounded, clamped to [0, horizon]) the mean of ``returns`` [N]; a τ with no
+        rows takes the linear interpolation of its neighbours (the nearest one beyond the last)."""
+        tau = time_left.reshape(-1).round().clamp(0, self.horizon).long()
+        returns = returns.reshape(-1).to(torch.float64)
+        if tau.numel() != returns.numel() or not tau.numel():
+            raise ValueError(f"need as many returns as time-left values (> 0), got {returns.numel()} and {tau.numel()}")
+        sums = torch.zeros(self.horizon + 1, dtype=torch.float64).index_add_(0, tau, returns)
+        counts = torch.zeros(self.horizon + 1, dtype=torch.float64).index_add_(0, tau, torch.ones_like(returns))
+        sums[0], counts[0] = 0.0, 1.0  # no time left: nothing to come
+        seen = torch.nonzero(counts > 0).squeeze(-1)
+        means = sums[seen] / counts[seen]
+        grid = torch.arange(self.horizon + 1, dtype=torch.float64)
+        self.values.copy_(torch.from_numpy(np.interp(grid.numpy(), seen.double().numpy(), means.numpy())))
+        return self
+
+    def forward(self, time_left: torch.Tensor) -> torch.Tensor:
+        tau = time_left.to(self.values.dtype).clamp(0, self.horizon)
+        low = tau.floor().long().clamp(max=self.horizon - 1)
+        frac = tau - low
+        value = self.values[low] * (1 - frac) + self.values[low + 1] * frac
+        return torch.where(time_left > 0, value, torch.zeros_like(value))
+
+
+class FiniteHorizonValueNet(nn.Module):
+    """V(s, τ) = b(τ) + r(images, τ / horizon), 0 where τ ≤ 0.
+
+    ``forward(*images, time_left)``: the images in the order of ``inputs``
+    (uint8 or float in [0, 1], ``[..., 3, H, W]``), then ``time_left``
+    ``[..., 1]`` (decision steps, :data:`opere_rl.keys.TIME_LEFT`); returns
+    ``[..., 1]``. ``baseline`` is a :class:`TimeBaseline` (a buffer: not
+    trained by gradients); ``residual`` a :class:`DualEncoderValueNet` that
+    also sees τ / horizon, its last layer zero at initialisation. Fit the
+    baseline and the residual's output units to the training targets with
+    :meth:`fit_targets` before training.
+
+    Args:
+        horizon: the mission budget in decision steps (τ is clamped to it).
+        encoder, pretrained, hidden, inputs: as :class:`DualEncoderValueNet`.
+
+    Examples:
+        >>> import torch
+        >>> net = FiniteHorizonValueNet(horizon=100)
+        >>> images = lambda: torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+        >>> net.fit_targets(torch.tensor([100.0, 50.0, 1.0]), torch.tensor([20.0, 10.0, 0.5]))
+        >>> net(images(), images(), torch.tensor([[100.0], [50.0], [0.0]])).detach().squeeze(-1)
+        tensor([20., 10.,  0.])
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        encoder: str = "mobilenet_v3_small",
+        pretrained: Pretrained = False,
+        hidden: int = 256,
+        inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+    ):
+        super().__init__()
+        self.baseline = TimeBaseline(horizon)
+        self.residual = DualEncoderValueNet(encoder, pretrained, hidden, inputs, extra_features=1)
+        self.inputs = self.residual.inputs
+        self._zero_output_layer()
+
+    @property
+    def horizon(self) -> int:
+        return self.baseline.horizon
+
+    def _zero_output_layer(self) -> None:
+        last = self.residual.head[-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+
+    def reset_parameters(self) -> None:
+        """A fresh residual (its output layer zero again); the fitted baseline stays."""
+        self.residual.reset_parameters()
+        self._zero_output_layer()
+
+    @torch.no_grad()
+    def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
+        """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and set the residual's output units to the
+        std of what b leaves (floored at 1e-3)."""
+        self.baseline.fit(time_left, returns)
+        left = returns.reshape(-1).double() - self.baseline(time_left.reshape(-1, 1)).reshape(-1).double()
+        scale = max(float(left.std()), 1e-3) if left.numel() > 1 else 1.0
+        self.residual.output.set(shift=0.0, scale=scale)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        *images, time_left = inputs
+        if len(images) != len(self.inputs):
+            raise TypeError(f"expected {len(self.inputs)} images {self.inputs} and time_left, got {len(inputs)} inputs")
+        time_left = time_left.to(self.baseline.values.dtype)
+        value = self.baseline(time_left) + self.residual(*images, extra=time_left / self.horizon)
+        return torch.where(time_left > 0, value, torch.zeros_like(value))
+
+
+def fit_time_baselines(module: nn.Module, time_left: torch.Tensor, returns: torch.Tensor) -> int:
+    """:meth:`FiniteHorizonValueNet.fit_targets` on every finite-horizon network inside ``module``
+    (each member of an ensemble); returns how many there were."""
+    nets = [m for m in module.modules() if isinstance(m, FiniteHorizonValueNet)]
+    for net in nets:
+        net.fit_targets(time_left, returns)
+    return len(nets)
+
+
+def time_baseline_of(module: nn.Module) -> TimeBaseline | None:
+    """The first :class:`TimeBaseline` inside ``module`` (members fitted on the same data share its values), or None."""
+    return next((m for m in module.modules() if isinstance(m, TimeBaseline)), None)
