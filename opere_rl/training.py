@@ -36,6 +36,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from opere_rl.data.rows import gather_rows
+from opere_rl.errors import OpereError
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,34 @@ class OfflineTraining:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
             raise ValueError(f"need epochs >= 1, batch_size >= 2 and lr > 0, got {self}")
+
+
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device of a ``device`` setting: ``"cpu"``, ``"cuda"`` (an error where no GPU is visible)
+    or ``"auto"`` (CUDA where available, else CPU).
+
+    Raises:
+        OpereError: an unknown name, or ``"cuda"`` without a CUDA device.
+    """
+    if name not in DEVICES:
+        raise OpereError(f"device must be one of {', '.join(DEVICES)}, got {name!r}", "device")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise OpereError("device=cuda but torch sees no CUDA device (use device=cpu or device=auto)", "device")
+    return torch.device(name)
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of ``module``'s first parameter (or buffer) that holds data; CPU for a module without
+    any (TorchRL's functional losses keep their networks' own copies on the ``meta`` device)."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        if tensor.device.type != "meta":
+            return tensor.device
+    return torch.device("cpu")
 
 
 @contextmanager
@@ -129,7 +158,7 @@ def recalibrate_batchnorm(module: nn.Module, data: TensorDictBase, in_keys: list
         for start in range(0, data.shape[0], batch_size):
             batch = order[start : start + batch_size]
             if batch.numel() > 1:  # BatchNorm cannot normalise a batch of one
-                module(gather_rows(inputs, batch))
+                module(gather_rows(inputs, batch).to(module_device(module)))
     for norm, momentum in zip(norms, momenta):
         norm.momentum = momentum
     module.eval()
@@ -187,6 +216,7 @@ def train_offline(
         raise ValueError(f"need at least 2 steps per rank to train on, got {n} for {world} rank(s)")
     batch_size = min(training.batch_size, n // world)
     params = [p for p in loss.parameters() if p.requires_grad]
+    device = module_device(loss)  # batches go where the loss's parameters are: move the loss to train on a GPU
     optimiser = torch.optim.Adam(params, lr=training.lr, weight_decay=training.weight_decay)
     generator = torch.Generator().manual_seed(int(seed))
     per_epoch = batches_per_epoch(n // world, batch_size)
@@ -198,7 +228,7 @@ def train_offline(
             order = shard(torch.randperm(n, generator=generator), rank, world)
             sums: dict[str, float] = {}
             for b in range(per_epoch):
-                batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size])
+                batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size]).to(device)
                 out = model(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss_"))
                 optimiser.zero_grad(set_to_none=True)

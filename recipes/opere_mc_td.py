@@ -39,7 +39,7 @@ from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import fit_baselines
-from opere_rl.training import torch_threads
+from opere_rl.training import resolve_device, torch_threads
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
 RANK = 0  # this process's rank under torchrun (set in start_distributed)
@@ -81,6 +81,7 @@ class Run:
         self.timings: dict[str, float] = {}
         self.worlds = U.world_seeds(seed, cfg.worlds)
         self.kth_plan = U.kth_plan(cfg.kth, seed)
+        self.device = resolve_device(cfg.device)  # training, predictions and the online adapter
 
     def timed(self, name: str, compute):
         started = time.perf_counter()
@@ -147,7 +148,7 @@ class Run:
         curves = self.validation_curves()  # an interrupted run's
 
         def fitted(name: str, build, fit):
-            module = build()
+            module = build().to(self.device)
             path = self.dir / "checkpoints" / f"{name}.pt"
             if path.exists():
                 module.load_state_dict(U.load(path))  # a damaged or tampered checkpoint is an OpereError naming it
@@ -155,7 +156,7 @@ class Run:
             torch.manual_seed(seed)
             fit(module)  # under torchrun every rank trains (DDP), rank 0 saves
             if RANK == 0:
-                U.save_atomic(module.state_dict(), path)
+                U.save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
             return module.eval()
 
         def mc(name: str):
@@ -324,6 +325,7 @@ def check_config(cfg: DictConfig) -> None:
               cfg.worlds.train, cfg.worlds.validation, cfg.worlds.test)
     if min(counts) < 1:
         raise OpereError("num_seeds, workers, threads, data.*_episodes and worlds.* must be >= 1", "config")
+    resolve_device(cfg.device)
     lrs = list(cfg.online.lr) if OmegaConf.is_list(cfg.online.lr) else None
     if not lrs or any(not isinstance(lr, (int, float)) or lr < 0 for lr in lrs):
         raise OpereError(f"online.lr must be a non-empty list of learning rates >= 0 to choose from, got {cfg.online.lr}", "online.lr")

@@ -9,6 +9,7 @@ seed: 0              # base seed: run i uses seed + i
 num_seeds: 3         # tables give [mean, std] over these runs and 95 % bootstrap intervals over runs and test episodes
 workers: 2           # (environment, seed) runs in parallel processes
 threads: 1           # torch CPU threads per run (online steps always run on one)
+device: cpu          # cpu, cuda or auto (CUDA where available): training, predictions and the online adapter
 output_dir: outputs/opere_mc_td/${now:%Y-%m-%d_%H-%M-%S}
 ground_truth: episode  # episode: per-state MC return of the test episode (the paper's); rollouts: also rollout values
 progress: true

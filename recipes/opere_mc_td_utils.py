@@ -40,7 +40,7 @@ from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
 from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
-from opere_rl.training import OfflineTraining, train_offline
+from opere_rl.training import OfflineTraining, module_device, train_offline
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
 
@@ -271,12 +271,13 @@ def with_target_probs(data: TensorDictBase, policy: CandidatePolicy) -> TensorDi
 
 def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple, batch_size: int = 64) -> TensorDict:
     """``module`` in eval mode under inference mode over ``data`` [N] in chunks (memmap rows read from
-    their files: :func:`~opere_rl.data.gather_rows`); its ``out_keys`` [N, ...]."""
+    their files: :func:`~opere_rl.data.gather_rows`) on the module's device; its ``out_keys`` [N, ...] on the CPU."""
     parts = []
     with torch.inference_mode(), eval_mode(module):
+        device = module_device(module)
         for start in range(0, data.shape[0], batch_size):
             rows = torch.arange(start, min(start + batch_size, data.shape[0]))
-            parts.append(module(gather_rows(data, rows)).select(*out_keys))
+            parts.append(module(gather_rows(data, rows).to(device)).select(*out_keys).cpu())
     return torch.cat(parts)
 
 
@@ -402,8 +403,8 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
                 if (index, t) in wanted:
                     i = wanted[index, t]
                     picks[i] = regret_picks([points[i]], value_scorer(adapter.module, stride_m))[0]
-                values.append(adapter.step(episode[t : t + 1]))
-                members.append(adapter.last_members)
+                values.append(adapter.step(episode[t : t + 1]).cpu())
+                members.append(adapter.last_members.cpu())
                 bar.update()
     return {"value": torch.stack(values), "members": torch.stack(members), "picks": picks}
 
@@ -449,12 +450,15 @@ def value_scorer(value: MinEnsembleValue, stride_m: float) -> Scorer:
         batch = TensorDict({k: torch.from_numpy(lookahead[k]) for k in IMAGE_KEYS}, batch_size=[len(lookahead[keys.MAP_IMAGE])])
         with torch.inference_mode(), eval_mode(value):
             if keys.TIME_LEFT not in value.in_keys:
-                return value(batch).get(keys.STATE_VALUE)[:, 0].numpy()
+                return value(batch.to(module_device(value))).get(keys.STATE_VALUE)[:, 0].cpu().numpy()
             now = torch.as_tensor(np.asarray(observation[keys.TIME_LEFT], dtype=np.float32).reshape(1))
             arrival = (now - travel_steps(observation[keys.CANDIDATES], stride_m)).clamp(min=0)[:, None]
             batch.set(keys.TIME_LEFT, arrival)
-            on_the_way = baseline(now[:, None]) - baseline(arrival) if baseline is not None else 0.0
-            return (value(batch).get(keys.STATE_VALUE) + on_the_way)[:, 0].numpy()
+            device = module_device(value)
+            scores = value(batch.to(device)).get(keys.STATE_VALUE)
+            if baseline is not None:
+                scores = scores + baseline(now[:, None].to(device)) - baseline(arrival.to(device))
+            return scores[:, 0].cpu().numpy()
 
     return Scorer(score, needs_lookahead=True)
 
@@ -468,7 +472,7 @@ def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
     def score(observation: dict, lookahead: dict) -> np.ndarray:
         batch = TensorDict({k: torch.from_numpy(observation[k])[None] for k in (*IMAGE_KEYS, keys.CANDIDATES)}, batch_size=[1])
         with torch.inference_mode(), params.to_module(network), eval_mode(network):
-            return network(batch).get(out_key)[0].numpy()
+            return network(batch.to(module_device(network))).get(out_key)[0].cpu().numpy()
 
     return Scorer(score, needs_lookahead=False)
 

@@ -287,3 +287,29 @@ def test_step_runs_on_its_own_threads_and_restores_the_callers(default_offline: 
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_head_only_adaptation_leaves_the_encoders_at_their_offline_weights() -> None:
+    offline = MinEnsembleValue(DualEncoderValueNet(hidden=8, inputs=("map_image",)), in_keys=("map_image",), seed=0)
+    adapter = OnlineTDAdapter(offline, lr=1e-2, trainable="head")
+    for i in range(3):
+        adapter.step(mobilenet_transition(32, terminated=True, seed=i))
+    named = dict(offline.named_parameters())
+    changed = {name for name, p in adapter.module.named_parameters() if not torch.equal(p, named[name])}
+    assert changed and all(".head." in name for name in changed)
+    assert not any(p.requires_grad for name, p in adapter.module.named_parameters() if ".encoders." in name)
+    with pytest.raises(ValueError, match="trainable"):
+        OnlineTDAdapter(offline, trainable="encoders")
+
+
+def test_anchor_pulls_the_adapted_weights_back_to_the_offline_ones() -> None:
+    """The same stream with and without an anchor (per-tensor and flat parameters): the anchored weights
+    end far nearer the offline ones."""
+    distances = {}
+    for anchor in (0.0, 100.0):
+        adapter = OnlineTDAdapter(ensemble(), lr=0.05, gamma=GAMMA, anchor=anchor, flat_parameters=anchor > 0)
+        for _ in range(20):
+            adapter.run(episode(), progress=False)
+        offline = ensemble()
+        distances[anchor] = sum(float((p - q).pow(2).sum()) for p, q in zip(adapter.module.parameters(), offline.parameters()))
+    assert distances[100.0] < 0.1 * distances[0.0]

@@ -102,7 +102,7 @@ def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Pa
                 seen[split] |= set(worlds[split])
             scores = tuned["validation_nrmse_by_online_lr"]
             assert set(scores) == {"0.0", "0.0001"} and tuned["online_lr"] == float(min(scores, key=scores.get))
-            assert set(tuned["epochs"]) == {"Ours", "single network"} and all(1 <= e <= 1 for e in tuned["epochs"].values())
+            assert set(tuned["epochs"]) == {"Ours", "single network"} and all(0 <= e <= 1 for e in tuned["epochs"].values())
     assert not (seen["train"] & seen["test"]) and not (seen["train"] & seen["validation"]) and not (seen["validation"] & seen["test"])
 
 

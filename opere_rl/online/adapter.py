@@ -17,7 +17,7 @@ from opere_rl.keys import NEXT
 from opere_rl.modules.value import eval_mode
 from opere_rl.objectives.value import TD0ValueLoss, _member_values
 from opere_rl.online.guard import DEFAULT_BAND_STDS, ValueBand, WeightSnapshot
-from opere_rl.training import torch_threads
+from opere_rl.training import module_device, torch_threads
 
 #: Adam options used unless ``optimizer_kwargs`` says otherwise: the single-tensor
 #: CPU default costs ~25 ms per step on a 2-member MobileNetV3 ensemble; the fused
@@ -90,6 +90,11 @@ class OnlineTDAdapter:
             is guarded. ``ValueBand.from_returns(returns, k)`` gives k × the
             returns' range.
         band_stds: the default band's half-width in the returns' std.
+        trainable: ``"all"`` (every parameter of θ') or ``"head"`` (only the
+            parameters of the members' MLP heads, those named ``...head...``:
+            the encoders stay at their offline weights and get no gradient).
+        anchor: weight of an L2 pull of the trained parameters back to their
+            offline values, added to the TD(0) loss (0: none).
         threads: torch intra-op threads for :meth:`step` (the caller's setting
             is restored after each step); ``None`` leaves them alone. One thread
             is the fastest for one transition and the only robust choice on
@@ -141,7 +146,13 @@ class OnlineTDAdapter:
         band: ValueBand | tuple[float, float] | None = None,
         band_stds: float = DEFAULT_BAND_STDS,
         threads: int | None = 1,
+        trainable: str = "all",
+        anchor: float = 0.0,
     ):
+        if trainable not in ("all", "head"):
+            raise ValueError(f"trainable must be 'all' or 'head', got {trainable!r}")
+        if not anchor >= 0:
+            raise ValueError(f"anchor must be >= 0, got {anchor}")
         if fused and train_mode:
             raise ValueError("fused=True needs train_mode=False (BatchNorm in eval mode)")
         self.module = copy.deepcopy(value_module).train(train_mode)
@@ -155,8 +166,15 @@ class OnlineTDAdapter:
         if fused and not fusable:
             raise ValueError("fused=True needs a value module whose parameters the TD(0) loss uses as they are")
         self.fused = fusable if fused is None else fused
+        if trainable == "head":
+            for name, param in self.module.named_parameters():
+                param.requires_grad_("head" in name.split("."))
+        self.trainable, self.anchor = trainable, float(anchor)
         self._params = [p for p in self.module.parameters() if p.requires_grad]
+        if not self._params:
+            raise ValueError(f"the value module has no parameters to adapt (trainable={trainable!r})")
         self._flat, self._grads = flatten_parameters(self._params) if flat_parameters else (None, [])
+        self._anchor_at = [p.detach().clone() for p in self._optimised()] if self.anchor else []
         self.band = ValueBand(*band) if isinstance(band, tuple) else band or ValueBand.from_output_scale(value_module, band_stds)
         self.threads = threads
         changing_buffers = [b for b in self.module.buffers() if b.is_floating_point()] if train_mode else []
@@ -217,6 +235,7 @@ class OnlineTDAdapter:
         """The min-ensemble estimate ``[..., 1]`` of θ' for the states in ``tensordict`` (eval mode, no
         gradient), guarded as :meth:`step` is (θ' may be rolled back; values outside the band even under
         the offline weights are clamped into it)."""
+        tensordict = tensordict.to(module_device(self.module))
         with torch_threads(self.threads) if self.threads else nullcontext():
             (value, _), good = self._guarded(lambda: self._predict(tensordict), checked=1)
         return value if good or self.band is None else self.band.clamp(value)
@@ -257,6 +276,8 @@ class OnlineTDAdapter:
             loss = self._fused_loss(transition, members)
         else:
             loss = self.loss(transition)["loss_value"]
+        if self.anchor:
+            loss = loss + self.anchor * sum((p - p0).pow(2).sum() for p, p0 in zip(self._optimised(), self._anchor_at))
         if torch.isfinite(loss):
             loss.backward()
             if not self.max_grad_norm:  # only the finiteness check: no rescaling pass
@@ -290,12 +311,13 @@ class OnlineTDAdapter:
 
         ``transition`` holds one step (batch ``[]`` or ``[1]``) with the value
         inputs, ``("next", <inputs>)``, ``("next", "reward")`` and the end flags.
-        Returns the prediction, a scalar tensor (guarded: see the class).
+        Returns the prediction, a scalar tensor (guarded: see the class). Inputs are moved to θ''s
+        device (the offline module's: move it to adapt on a GPU); outputs stay there.
         """
         if transition.numel() != 1:
             raise ValueError(f"step takes one transition, got batch size {tuple(transition.batch_size)}")
         with torch_threads(self.threads) if self.threads else nullcontext():
-            return self._step(transition.reshape(1))
+            return self._step(transition.reshape(1).to(module_device(self.module)))
 
     def _step(self, transition: TensorDictBase) -> torch.Tensor:
         finite_s, finite_next = self._finite_inputs(transition)
