@@ -1,5 +1,5 @@
 """Evaluation metrics: NRMSE and R² of predicted against true values, decision regret, coverage,
-and bootstrap intervals over seeds and episodes.
+a path's reversals and revisits, and bootstrap intervals over seeds and episodes.
 
 Every metric takes tensors, numpy arrays or sequences and returns a float.
 """
@@ -93,6 +93,40 @@ def coverage_fraction(seen_cells: ArrayLike | int | float, reachable_cells: Arra
     if float(reachable) <= 0:
         raise ValueError("coverage is undefined: no reachable cells")
     return float(seen) / float(reachable)
+
+
+def path_reversals(xy: ArrayLike, min_move_m: float = 0.1, angle_deg: float = 135.0) -> int:
+    """How often a path turns back: consecutive moves (each longer than ``min_move_m``) whose headings
+    differ by more than ``angle_deg``. ``xy`` [T, 2] the positions, in metres.
+
+    Examples:
+        >>> path_reversals([[0, 0], [1, 0], [2, 0], [1, 0], [1, 1], [1, 0]])
+        2
+    """
+    moves = np.diff(np.asarray(xy, dtype=np.float64).reshape(-1, 2), axis=0)
+    moves = moves[np.linalg.norm(moves, axis=1) > min_move_m]
+    if len(moves) < 2:
+        return 0
+    unit = moves / np.linalg.norm(moves, axis=1, keepdims=True)
+    cosine = np.clip((unit[1:] * unit[:-1]).sum(axis=1), -1.0, 1.0)
+    return int(np.count_nonzero(cosine < math.cos(math.radians(angle_deg))))
+
+
+def path_revisits(xy: ArrayLike, radius_m: float = 0.5, min_gap: int = 5) -> float:
+    """The fraction of a path's positions within ``radius_m`` of a position it had at least ``min_gap``
+    steps earlier (going back over its own path; standing still or driving on does not count).
+    ``xy`` [T, 2] in metres; 0 for a path shorter than ``min_gap + 1``.
+
+    Examples:
+        >>> path_revisits([[0, 0], [1, 0], [2, 0], [1, 0], [0, 0]], radius_m=0.1, min_gap=2)
+        0.4
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if len(xy) <= min_gap:
+        return 0.0
+    distance = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    earlier = np.tril(np.ones_like(distance, dtype=bool), k=-min_gap)  # [t, u]: u <= t - min_gap
+    return float(np.mean((earlier & (distance <= radius_m)).any(axis=1)))
 
 
 def _pair(first: ArrayLike, second: ArrayLike, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:

@@ -202,7 +202,9 @@ def train_offline(
         training: the budget.
         seed: seeds the batch order.
         after_step: called after every optimiser step.
-        on_epoch: called with (epoch, the mean of each loss output over this rank's batches of the epoch).
+        on_epoch: called with (epoch, the mean of each loss output over this rank's batches of the epoch);
+            a return value of True stops training after that epoch (early stopping; under
+            ``torch.distributed`` every rank must decide alike).
         progress: show a progress bar over the batches.
         desc: the progress bar's label.
 
@@ -244,8 +246,8 @@ def train_offline(
                 bar.update()
                 bar.set_postfix_str(f"epoch {epoch + 1} loss {float(total.detach()):.3g}")
             history.append({k: v / per_epoch for k, v in sums.items()})
-            if on_epoch is not None:
-                on_epoch(epoch, history[-1])
+            if on_epoch is not None and on_epoch(epoch, history[-1]) is True:
+                break
     if training.precise_bn:
         _recalibrate_loss(loss, data, training.precise_bn_batch_size, seed)
     set_mode(loss, False)

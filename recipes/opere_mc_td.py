@@ -161,7 +161,7 @@ class Run:
 
         def mc(name: str):
             def fit(v):
-                curves[name] = U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation)
+                curves[name] = U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation, cfg.train.patience)
                 if RANK == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
                     U.save_atomic(curves, self.curves_path)
             return fit
@@ -186,32 +186,38 @@ class Run:
         """The validation NRMSE per epoch of each early-stopped model trained so far ({} before any)."""
         return U.load(self.curves_path) if self.curves_path.exists() else {}
 
-    def adapter(self, value, lr: float) -> OnlineTDAdapter:
-        o = self.cfg.online
-        return OnlineTDAdapter(value, lr=lr, gamma=self.cfg.data.gamma, updates_per_step=o.updates_per_step)
+    def adapter(self, value, setting: dict) -> OnlineTDAdapter:
+        """The online TD(0) adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor"})."""
+        return OnlineTDAdapter(value, lr=setting["lr"], gamma=self.cfg.data.gamma, updates_per_step=self.cfg.online.updates_per_step,
+                               trainable=setting["trainable"], anchor=setting["anchor"])
 
     def tuning(self, models, validation) -> dict:
-        """The online learning rate with the lowest NRMSE on the validation worlds' episodes (``online.lr`` a list to choose from)."""
+        """The online setting (learning rate × trainable parameters × anchor, :func:`opere_mc_td_utils.online_settings`)
+        with the lowest NRMSE on the validation worlds' episodes, with each setting's NRMSE and mean shift (the
+        mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
         episodes, truth = U.split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
-        scores = {}
+        offline = U.ensemble_predictions(models["Ours"], validation)["value"]
+        scores, shifts, settings = {}, {}, U.online_settings(self.cfg.online)
         with torch_threads(1):
-            for lr in self.cfg.online.lr:
-                value = U.online_predictions(self.adapter(models["Ours"], lr), episodes, f"validation: online lr {lr:g}")["value"]
-                scores[str(lr)] = nrmse(value, truth)
+            for name, setting in settings.items():
+                value = U.online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
+                scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
         curves = self.validation_curves()
-        return {"online_lr": float(min(scores, key=scores.get)), "validation_nrmse_by_online_lr": scores,
+        best = min(scores, key=scores.get)
+        return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
+                "validation_mean_shift_by_online_setting": shifts,
                 "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
 
     def decisions(self, episodes):
         """The branching decision points of the test world's episodes, with the expert's choice (rollouts)."""
         return U.decision_points(self.env(self.worlds["test"][0]), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
 
-    def predictions(self, models, data, episodes, points, lr: float):
+    def predictions(self, models, data, episodes, points, online: dict):
         """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
         and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
         with torch_threads(1):
-            ours = U.online_predictions(self.adapter(models["Ours"], lr), episodes, "Ours: online TD(0)", points, self.stride_m)
-            single = U.online_predictions(self.adapter(models["single network"], lr), episodes, "single network: online TD(0)")
+            ours = U.online_predictions(self.adapter(models["Ours"], online), episodes, "Ours: online TD(0)", points, self.stride_m)
+            single = U.online_predictions(self.adapter(models["single network"], online), episodes, "single network: online TD(0)")
         offline = U.ensemble_predictions(models["Ours"], data)
         return {
             "truth": data.get(keys.MC_RETURN)[:, 0].clone(),
@@ -266,7 +272,7 @@ class Run:
             **{name: U.predictor_scorer(models[name], stride) for name in BASELINES},
         }
 
-    def closed_loop(self, models, world: str | int, lr: float):
+    def closed_loop(self, models, world: str | int, online: dict):
         """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online)."""
         env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
         seed = U.stage_seed("closed_loop", self.seed)
@@ -274,7 +280,7 @@ class Run:
         out = {}
         with torch_threads(1):
             for method in PLANNERS:
-                adapter = self.adapter(models["Ours"], lr) if method == "Ours" else None
+                adapter = self.adapter(models["Ours"], online) if method == "Ours" else None
                 scorer = U.value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
                 hysteresis = None if method in ("Frontier", "Nearest-frontier") else margin  # those keep their goal themselves
                 out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
@@ -290,24 +296,24 @@ class Run:
         if RANK > 0:  # under torchrun the other ranks only help train
             return {}
         tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
-        lr = tuned["online_lr"]
+        online = tuned["online"]
         episodes = U.split_by_episode(sets["test"])
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
-        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, lr)))
+        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, online)))
         results = {
             "worlds": self.worlds,
             "tuning": tuned,
             "predictions": predictions,
             "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
-            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], lr))),
+            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], online))),
         }
         if "kth" in sets:
             kth_episodes = U.split_by_episode(sets["kth"])
             results["kth_plan"] = Path(self.kth_plan).parent.name
             results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
-                "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], lr)))
+                "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], online)))
             results["kth_closed_loop"] = self.timed("closed loop", lambda: self.stage(
-                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", lr)))
+                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", online)))
         if self.cfg.ground_truth == "rollouts":
             results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(sets["test"], episodes)))
         print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
@@ -329,6 +335,10 @@ def check_config(cfg: DictConfig) -> None:
     lrs = list(cfg.online.lr) if OmegaConf.is_list(cfg.online.lr) else None
     if not lrs or any(not isinstance(lr, (int, float)) or lr < 0 for lr in lrs):
         raise OpereError(f"online.lr must be a non-empty list of learning rates >= 0 to choose from, got {cfg.online.lr}", "online.lr")
+    if not OmegaConf.is_list(cfg.online.trainable) or not set(cfg.online.trainable) <= {"all", "head"} or not cfg.online.trainable:
+        raise OpereError(f"online.trainable must be a non-empty list of 'all' and/or 'head', got {cfg.online.trainable}", "online.trainable")
+    if not OmegaConf.is_list(cfg.online.anchor) or not cfg.online.anchor or any(not isinstance(a, (int, float)) or a < 0 for a in cfg.online.anchor):
+        raise OpereError(f"online.anchor must be a non-empty list of weights >= 0, got {cfg.online.anchor}", "online.anchor")
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)

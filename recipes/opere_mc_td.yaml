@@ -42,11 +42,14 @@ model:
 
 train:
   epochs: 6          # at most: the epoch with the lowest validation NRMSE is kept (Ours, single network)
+  patience: 2        # stop once this many epochs in a row do not beat the best validation NRMSE
   batch_size: 32
   lr: 1.0e-3
 
-online:
-  lr: [0.0, 1.0e-5, 1.0e-4]  # Adam; the rate with the lowest validation NRMSE is used (0: no adaptation)
+online:              # every lr × trainable × anchor is tried on the validation worlds; the lowest NRMSE is used
+  lr: [0.0, 1.0e-4, 1.0e-3]  # Adam (0: no adaptation)
+  trainable: [all, head]     # all parameters, or only the members' MLP heads (encoders frozen)
+  anchor: [0.0]              # L2 pull back to the offline weights
   updates_per_step: 1
 
 baselines:

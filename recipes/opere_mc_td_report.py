@@ -29,7 +29,7 @@ METHODS = ("IS", "FQE", "DICE", "Ours", *BASELINES)  # table 1
 PLANNERS = ("Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours")  # table 3 (closed loop)
 PICKERS = (*PLANNERS, *BASELINES)  # table 2 (regret)
 ABLATIONS = {"w/o TD": "w/o TD", "w/ TD": "Ours", "single network": "single network", TIME_ONLY: TIME_ONLY, COVERAGE_ONLY: COVERAGE_ONLY}
-CLOSED_LOOP = ("lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls")
+CLOSED_LOOP = ("lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls", "reversals", "revisits")
 FITS = {"nrmse": nrmse, "r2": r2_score}
 LOWER_IS_BETTER = {"nrmse": True, "r2": False, "regret": True, "lidar_auc": False}
 
@@ -142,6 +142,7 @@ def aggregate(raw: dict[str, list[dict]], cfg) -> dict[str, Any]:
         results["table2"][env] = _regret_table(runs)
         results["table3"][env] = _closed_loop_table([r["closed_loop"] for r in runs])
         results["table4"][env] = _fit_table(runs, ABLATIONS, "predictions")
+        results.setdefault("drift", {})[env] = _drift_table(runs)
         kth = [r for r in runs if "kth_predictions" in r]
         if kth:
             results.setdefault("table1_kth", {})[env] = _fit_table(kth, {m: m for m in METHODS}, "kth_predictions")
@@ -152,6 +153,25 @@ def aggregate(raw: dict[str, list[dict]], cfg) -> dict[str, Any]:
         results.setdefault("worlds", {})[env] = [{**r["worlds"], "kth": r.get("kth_plan")} for r in runs]
     results["claims"] = claims(raw)
     return results
+
+
+def _drift_table(runs: list[dict]) -> dict[str, dict]:
+    """Mean over the test steps of the truth, of the offline and the adapted predictions, and of their
+    difference (``shift``: the online adaptation's drift), each with its interval."""
+    groups = [episode_units(run["predictions"], ("Ours", "w/o TD")) for run in runs]
+
+    def mean_of(key: str, minus: str | None = None) -> Callable[[list], float]:
+        def statistic(units: list[dict]) -> float:
+            values = torch.cat([u[key] - (u[minus] if minus else 0.0) for u in units])
+            return float(values.double().mean())
+        return statistic
+
+    table = {}
+    for name, statistic in (("truth", mean_of("truth")), ("w/o TD", mean_of("w/o TD")), ("Ours", mean_of("Ours")),
+                            ("shift", mean_of("Ours", "w/o TD"))):
+        table[name] = mean_std([statistic(g) for g in groups])
+        table[f"{name}_ci"] = _interval(groups, statistic)
+    return table
 
 
 def _rollout_table(runs: list[dict]) -> dict[str, dict]:
@@ -259,11 +279,21 @@ def _fit_lines(table: dict, rows: tuple[str, ...], title: str) -> list[str]:
 
 
 def _loop_lines(table: dict, title: str) -> list[str]:
-    lines = [title, "", "| env | planner | LiDAR | camera | LiDAR AUC (s) | camera AUC (s) | goal switches | stalls |", "|---" * 8 + "|"]
+    lines = [title, "", "| env | planner | LiDAR | camera | LiDAR AUC (s) | camera AUC (s) | goal switches | stalls | reversals | revisits |",
+             "|---" * 10 + "|"]
     for env, row in table.items():
         for p in PLANNERS:
             lines.append(f"| {env} | {p} | {_cell(row[p], 'lidar')} | {_cell(row[p], 'camera')} | {_cell(row[p], 'lidar_auc', 1)} | "
-                         f"{_cell(row[p], 'camera_auc', 1)} | {_cell(row[p], 'goal_switches', 1)} | {_cell(row[p], 'stalls', 1)} |")
+                         f"{_cell(row[p], 'camera_auc', 1)} | {_cell(row[p], 'goal_switches', 1)} | {_cell(row[p], 'stalls', 1)} | "
+                         f"{_cell(row[p], 'reversals', 1)} | {_cell(row[p], 'revisits', 2)} |")
+    return lines + [""]
+
+
+def _drift_lines(table: dict) -> list[str]:
+    lines = ["## Online adaptation: mean shift of the predictions (w/ TD − w/o TD) against the mean truth", "",
+             "| env | mean truth | mean w/o TD | mean w/ TD | shift (w/ TD − w/o TD) |", "|---" * 5 + "|"]
+    for env, row in table.items():
+        lines.append(f"| {env} | " + " | ".join(_cell(row, k, 2) for k in ("truth", "w/o TD", "Ours", "shift")) + " |")
     return lines + [""]
 
 
@@ -286,6 +316,7 @@ def markdown(results: dict[str, Any], raw: dict[str, list[dict]]) -> str:
     if "table3_kth" in results:
         lines += _loop_lines(results["table3_kth"], "## Table 3 on the KTH floor plans")
     lines += _fit_lines(results["table4"], tuple(ABLATIONS), "## Table 4: ablation and baselines (NRMSE ↓ / R² ↑)")
+    lines += _drift_lines(results["drift"])
     if "table1_rollouts" in results:
         lines += ["## Table 1 against rollout values of the target policy (NRMSE, R²: mean ± std)", ""]
         for env, row in results["table1_rollouts"].items():

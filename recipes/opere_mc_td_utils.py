@@ -37,7 +37,7 @@ from opere_rl.modules import (
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, write_action_log_prob
 from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
-from opere_rl.metrics import nrmse
+from opere_rl.metrics import nrmse, path_reversals, path_revisits
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.training import OfflineTraining, module_device, train_offline
@@ -246,6 +246,18 @@ def target_scale(targets: torch.Tensor) -> tuple[float, float]:
     return float(targets.mean()), max(float(targets.std()), 1e-3) if targets.numel() > 1 else 1.0
 
 
+def online_settings(online_cfg) -> dict[str, dict]:
+    """The online adaptation settings to choose from on the validation worlds, by name: every learning rate
+    of ``online_cfg.lr`` × ``trainable`` × ``anchor``, lr 0 (no adaptation) once."""
+    settings = {}
+    for lr in online_cfg.lr:
+        for trainable in online_cfg.trainable if lr > 0 else ["all"]:
+            for anchor in online_cfg.anchor if lr > 0 else [0.0]:
+                name = "none" if lr == 0 else f"lr {lr:g}, {trainable}" + (f", anchor {anchor:g}" if anchor else "")
+                settings[name] = {"lr": float(lr), "trainable": str(trainable), "anchor": float(anchor)}
+    return settings
+
+
 def budget(train_cfg) -> OfflineTraining:
     return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr)
 
@@ -284,7 +296,7 @@ def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple,
 # ---- training --------------------------------------------------------------------------------
 def train_mc(
     value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str,
-    validation: TensorDictBase | None = None,
+    validation: TensorDictBase | None = None, patience: int | None = None,
 ) -> list[float]:
     """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units.
 
@@ -292,7 +304,8 @@ def train_mc(
     episodes' MC returns is measured before training (epoch 0: for a finite-horizon value, its time
     baseline alone) and after each epoch, and the weights of the best epoch are kept (their BatchNorm
     statistics are the running ones of that epoch; the precise-BN pass at the end of training counts
-    only where the last epoch is the best). Returns the NRMSE per epoch, 0..epochs ([] without).
+    only where the last epoch is the best); with ``patience``, training stops once that many epochs in a
+    row did not beat the best. Returns the NRMSE per epoch run, from 0 ([] without validation).
     """
     fit_output_units(value, data)
     scores: list[float] = []
@@ -303,16 +316,18 @@ def train_mc(
         if len(scores) == 1 or scores[-1] < min(scores[:-1]):  # the first best epoch, as the tuning record reports
             best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
 
-    def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
+    def on_epoch(epoch: int, metrics: dict[str, float]) -> bool:
         if log is not None:
             log(epoch, metrics)
-        if validation is not None:
-            score(epoch + 1)
+        if validation is None:
+            return False
+        score(epoch + 1)
+        return patience is not None and epoch + 1 - best["epoch"] >= patience
 
     if validation is not None:
         score(0)
     train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"])
-    if best and best["epoch"] != training.epochs:
+    if best and best["epoch"] != training.epochs:  # also where training stopped early: the precise-BN pass ran on a later epoch
         value.load_state_dict(best["state"])
     value.eval()
     return scores
@@ -609,11 +624,13 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
     is the one that scores. Returns the camera and LiDAR coverage fractions after each step
     (held at their last values once exploration ends early), the areas under those curves
     (``camera_auc``, ``lidar_auc``: fraction × seconds, trapezoids over the mission) and the
-    env's goal-guard counts at the end (``stalls``, ``goal_switches``).
+    env's goal-guard counts at the end (``stalls``, ``goal_switches``), and the path's ``reversals``
+    and ``revisits`` (:func:`~opere_rl.metrics.path_reversals`, :func:`~opere_rl.metrics.path_revisits`).
     """
     observation, info = env.reset(seed=seed)
     observation = with_mission_time(observation, env.max_steps)
     coverage = {"camera": [info["camera_coverage"]], "lidar": [info["lidar_coverage"]]}
+    path = [observation[keys.POSE][:2].copy()]
     if adapter is not None:
         adapter.reset()
     for t in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
@@ -624,6 +641,7 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
         next_observation = with_mission_time(next_observation, env.max_steps - t - 1)
         coverage["camera"].append(info["camera_coverage"])
         coverage["lidar"].append(info["lidar_coverage"])
+        path.append(next_observation[keys.POSE][:2].copy())
         if adapter is not None:
             adapter.step(transition(observation, next_observation, reward, terminated, truncated))
         if terminated or truncated:
@@ -635,6 +653,7 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
         **coverage,
         **{f"{sensor}_auc": float(np.trapezoid(coverage[sensor], dx=env.step_dt_s)) for sensor in ("camera", "lidar")},
         "stalls": int(info["stalls"]), "goal_switches": int(info["goal_switches"]),
+        "reversals": path_reversals(path), "revisits": path_revisits(path),
     }
 
 

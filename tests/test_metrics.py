@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from opere_rl.metrics import bootstrap_interval, coverage_fraction, decision_regret, nrmse, r2_score, value_regret
+from opere_rl.metrics import (
+    bootstrap_interval, coverage_fraction, decision_regret, nrmse, path_reversals, path_revisits, r2_score, value_regret,
+)
 
 
 def test_perfect_prediction() -> None:
@@ -85,3 +87,14 @@ def test_bootstrap_interval_leaves_out_undefined_statistics():
     assert bootstrap_interval([], lambda u: 1.0) is None
     # A group whose statistic is undefined on every draw does not drag the others' mean.
     assert bootstrap_interval([[5.0], ["x"]], lambda u: u[0] if u[0] != "x" else None) == [5.0, 5.0]
+
+
+def test_path_reversals_and_revisits_of_a_shuttle_and_a_spiral():
+    shuttle = [[x, 0.0] for x in [0, 1, 2, 3, 2, 1, 0, 1, 2, 3]]  # turns back at x = 3 and at x = 0
+    assert path_reversals(shuttle) == 2
+    # positions 4..9 lie on earlier ones at least 2 steps back (x = 2 at 4 on 2, ... x = 3 at 9 on 3)
+    assert path_revisits(shuttle, radius_m=0.1, min_gap=2) == pytest.approx(6 / 10)
+    angles = np.linspace(0, 4 * np.pi, 60)
+    spiral = np.stack([(1 + angles) * np.cos(angles), (1 + angles) * np.sin(angles)], axis=1)
+    assert path_reversals(spiral) == 0 and path_revisits(spiral, radius_m=0.3) == 0.0
+    assert path_reversals([[0, 0], [0, 0.05], [0, 0]]) == 0  # moves below min_move_m are jitter, not reversals

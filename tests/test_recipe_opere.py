@@ -20,7 +20,7 @@ RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 TINY = [
     "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false", "worlds.train=2", "kth.plans=[50052751]",
     "data.train_episodes=1", "data.validation_episodes=1", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
-    "online.lr=[0.0,1.0e-4]",
+    "online.lr=[0.0,1.0e-4]", "online.trainable=[all,head]",
     "model.hidden=16", "train.epochs=1", "train.batch_size=4", "baselines.bc_epochs=2",
     "regret.per_episode=2", "regret.rollouts=1", "regret.horizon=3", "regret.min_margin=0.0", "closed_loop.steps=4",
 ]
@@ -28,7 +28,7 @@ METHODS = ["IS", "FQE", "DICE", "Ours", "Time-only", "Coverage-only"]
 PLANNERS = ["Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours"]
 PICKERS = [*PLANNERS, "Time-only", "Coverage-only"]
 ABLATIONS = ["w/o TD", "w/ TD", "single network", "Time-only", "Coverage-only"]
-LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls"]
+LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls", "reversals", "revisits"]
 
 
 def run_recipe(output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -64,7 +64,7 @@ def load_stage(path: Path):
 def test_results_have_the_papers_table_shape(first_run: Path) -> None:
     results = json.loads((first_run / "results.json").read_text())
     tables = {"table1", "table2", "table3", "table4", "table1_kth", "table3_kth"}
-    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds"}
+    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds", "drift"}
     for table in tables:
         assert list(results[table]) == ["corridor", "cave"]
     for env in ("corridor", "cave"):
@@ -83,6 +83,9 @@ def test_results_have_the_papers_table_shape(first_run: Path) -> None:
                 for key in LOOP:
                     assert is_stat(results[table][env][p][key]) and is_interval(results[table][env][p][f"{key}_ci"], results[table][env][p][key])
                 assert 0 < results[table][env][p]["lidar"][0] <= 1 and results[table][env][p]["stalls"][0] >= 0
+        drift = results["drift"][env]
+        assert all(is_stat(drift[k]) and is_interval(drift[f"{k}_ci"], drift[k]) for k in ("truth", "w/o TD", "Ours", "shift"))
+        assert drift["shift"][0] == pytest.approx(drift["Ours"][0] - drift["w/o TD"][0], abs=1e-4)  # a mean of differences
         for claim, per_env in results["claims"].items():
             assert per_env[env]["verdict"] in ("holds", "does not hold", "cannot tell"), claim
     assert results["config"]["data"]["gamma"] == 0.9 and results["seconds"] > 0
@@ -96,13 +99,18 @@ def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Pa
     results = json.loads((first_run / "results.json").read_text())
     seen: dict[str, set] = {"train": set(), "validation": set(), "test": set()}
     for env in ("corridor", "cave"):
-        for worlds, tuned in zip(results["worlds"][env], results["tuning"][env]):
+        for seed, (worlds, tuned) in enumerate(zip(results["worlds"][env], results["tuning"][env])):
             assert len(worlds["train"]) == 2 and worlds["kth"] == "50052751"
             for split in seen:
                 seen[split] |= set(worlds[split])
-            scores = tuned["validation_nrmse_by_online_lr"]
-            assert set(scores) == {"0.0", "0.0001"} and tuned["online_lr"] == float(min(scores, key=scores.get))
-            assert set(tuned["epochs"]) == {"Ours", "single network"} and all(0 <= e <= 1 for e in tuned["epochs"].values())
+            scores = tuned["validation_nrmse_by_online_setting"]
+            assert set(scores) == {"none", "lr 0.0001, all", "lr 0.0001, head"} == set(tuned["validation_mean_shift_by_online_setting"])
+            best = min(scores, key=scores.get)
+            assert tuned["online"] == {"lr": 0.0 if best == "none" else 1e-4, "trainable": "head" if best.endswith("head") else "all", "anchor": 0.0}
+            curves = json.loads((first_run / "runs" / env / f"seed_{seed}" / "checkpoints" / "validation_curves.json").read_text())
+            assert all(len(curve) == 2 for curve in curves.values())  # before training (the time baseline alone) and after epoch 1
+            assert tuned["epochs"] == {name: int(np.argmin(curve)) for name, curve in curves.items()}
+            assert set(tuned["epochs"]) == {"Ours", "single network"}
     assert not (seen["train"] & seen["test"]) and not (seen["train"] & seen["validation"]) and not (seen["validation"] & seen["test"])
 
 

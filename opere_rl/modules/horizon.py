@@ -72,7 +72,7 @@ class TimeBaseline(nn.Module):
 
 
 class FiniteHorizonValueNet(nn.Module):
-    """V(s, τ) = b(τ) + r(images, τ / horizon), 0 where τ ≤ 0.
+    """V(s, τ) = b(τ) + r(images, τ / horizon) (or b(τ) · (1 + r), ``combine="scale"``), 0 where τ ≤ 0.
 
     ``forward(*images, time_left)``: the images in the order of ``inputs``
     (uint8 or float in [0, 1], ``[..., 3, H, W]``), then ``time_left``
@@ -86,6 +86,9 @@ class FiniteHorizonValueNet(nn.Module):
     Args:
         horizon: the mission budget in decision steps (τ is clamped to it).
         encoder, pretrained, hidden, inputs: as :class:`DualEncoderValueNet`.
+        combine: ``"add"``: the images add to b(τ); ``"scale"``: they scale it, r
+            the relative gain of this state over the average one (the return
+            still to come as a state-dependent rate times the time left).
 
     Examples:
         >>> import torch
@@ -103,8 +106,12 @@ class FiniteHorizonValueNet(nn.Module):
         pretrained: Pretrained = False,
         hidden: int = 256,
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+        combine: str = "add",
     ):
         super().__init__()
+        if combine not in ("add", "scale"):
+            raise ValueError(f"combine must be 'add' or 'scale', got {combine!r}")
+        self.combine = combine
         self.baseline = TimeBaseline(horizon)
         self.residual = DualEncoderValueNet(encoder, pretrained, hidden, inputs, extra_features=1)
         self.inputs = self.residual.inputs
@@ -127,9 +134,12 @@ class FiniteHorizonValueNet(nn.Module):
     @torch.no_grad()
     def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
         """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and set the residual's output units to the
-        std of what b leaves (floored at 1e-3)."""
+        std of what b leaves (floored at 1e-3): G − b(τ), or G / b(τ) − 1 where b(τ) > 0 (``"scale"``)."""
         self.baseline.fit(time_left, returns)
-        left = returns.reshape(-1).double() - self.baseline(time_left.reshape(-1, 1)).reshape(-1).double()
+        expected = self.baseline(time_left.reshape(-1, 1)).reshape(-1).double()
+        left = returns.reshape(-1).double() - expected
+        if self.combine == "scale":
+            left = left[expected > 0] / expected[expected > 0]
         scale = max(float(left.std()), 1e-3) if left.numel() > 1 else 1.0
         self.residual.output.set(shift=0.0, scale=scale)
 
@@ -138,7 +148,8 @@ class FiniteHorizonValueNet(nn.Module):
         if len(images) != len(self.inputs):
             raise TypeError(f"expected {len(self.inputs)} images {self.inputs} and time_left, got {len(inputs)} inputs")
         time_left = time_left.to(self.baseline.values.dtype)
-        value = self.baseline(time_left) + self.residual(*images, extra=time_left / self.horizon)
+        expected, residual = self.baseline(time_left), self.residual(*images, extra=time_left / self.horizon)
+        value = expected + residual if self.combine == "add" else expected * (1 + residual)
         return torch.where(time_left > 0, value, torch.zeros_like(value))
 
 

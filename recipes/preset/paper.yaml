@@ -16,6 +16,7 @@ model:
   members: 2
 train:
   epochs: 50
+  patience: 10
   batch_size: 32
   lr: 1.0e-4
 regret:
