@@ -15,7 +15,7 @@ ground_truth: episode  # episode: per-state MC return of the test episode (the p
 progress: true
 
 worlds:              # procedural worlds per run (world seeds, disjoint across splits and runs)
-  train: 2           # behaviour episodes are simulated in each
+  train: 4           # behaviour episodes are simulated in each
   validation: 1      # every tunable setting (epochs, online lr) is chosen here
   test: 1            # never seen before the final evaluation; the first also hosts regret and closed loop
 
@@ -30,7 +30,7 @@ env:
   max_steps: 100     # steps of 0.5 s per simulated episode
 
 data:
-  train_episodes: 2       # behaviour-policy episodes per training world
+  train_episodes: 1       # behaviour-policy episodes per training world
   validation_episodes: 1  # target-policy episodes per validation world
   test_episodes: 2        # target-policy episodes per test world
   gamma: 1.0
@@ -61,10 +61,10 @@ baselines:
   dice: bestdice
 
 regret:
-  per_episode: 2     # evenly spaced branching steps examined per test episode
-  rollouts: 8        # expert: rollouts of the target policy per candidate
+  per_episode: 3     # evenly spaced branching steps examined per test episode
+  rollouts: 6        # expert: rollouts of the target policy per candidate
   horizon: 15        # expert: steps per rollout
-  min_margin: 0.05   # keep decisions where the expert's best beats the runner-up by this fraction
+  min_margin: 0.02   # keep decisions where the expert's best beats the runner-up by this fraction
   gamma: ${data.gamma}
   processes: 1
 

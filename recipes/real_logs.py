@@ -72,7 +72,7 @@ from opere_rl import keys
 from opere_rl.argtypes import discount, positive_float, positive_int
 from opere_rl.errors import run_command
 from opere_rl.io.trajectories import ReadReport
-from opere_rl.modules import MinEnsembleValue, set_output_scale
+from opere_rl.modules import MinEnsembleValue, fit_time_baselines
 from opere_rl.objectives import MCValueLoss
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, fit_baselines
@@ -161,20 +161,20 @@ def state_keys(data: Sequence[LogData]) -> tuple[str, ...]:
 
 
 def train(
-    config: Config, data: Sequence[LogData], in_keys: Sequence[str], work: Path, progress: bool
+    config: Config, data: Sequence[LogData], image_keys: Sequence[str], work: Path, progress: bool
 ) -> tuple[MinEnsembleValue, list[dict[str, float]]]:
     """The offline module, MC-trained on the training episodes of every log, and its per-epoch losses.
 
-    Its outputs are in the units of the training returns (mean and std,
-    :class:`~opere_rl.modules.OutputScale`); ``train_offline`` then recomputes its BatchNorm statistics
+    It reads ``image_keys`` and ``time_left``: a finite-horizon value, the training returns' mean per
+    time left (:class:`~opere_rl.modules.TimeBaseline`) plus what the images add, in the units of the
+    residual returns (:func:`~opere_rl.modules.fit_time_baselines`); ``train_offline`` then recomputes its BatchNorm statistics
     over those steps (precise BN: without it the eval-mode predictions are nearly constant after a
     short training). The losses also go to
     ``work/metrics`` (TorchRL's CSV logger), the module to ``work/value_offline.pt``.
     """
-    module = make_value_module(in_keys, config.hidden, config.members, config.seed)
-    steps = torch.cat([e.select(*in_keys, keys.MC_RETURN) for d in data for e in d.train])
-    returns = steps[keys.MC_RETURN].double()
-    set_output_scale(module, float(returns.mean()), max(float(returns.std()), 1e-3))
+    module = make_value_module(image_keys, config.hidden, config.members, config.seed, config.episode_steps)
+    steps = torch.cat([e.select(*module.in_keys, keys.MC_RETURN) for d in data for e in d.train])
+    fit_time_baselines(module, steps[keys.TIME_LEFT], steps[keys.MC_RETURN])
     logger = CSVLogger("metrics", log_dir=str(work))
 
     def log_epoch(epoch: int, means: dict[str, float]) -> None:
@@ -183,7 +183,8 @@ def train(
 
     training = OfflineTraining(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr)
     history = train_offline(MCValueLoss(module), steps, training, seed=config.seed, on_epoch=log_epoch, progress=progress)
-    checkpoint = {"in_keys": list(in_keys), "hidden": config.hidden, "members": config.members, "state_dict": module.state_dict()}
+    checkpoint = {"image_keys": list(image_keys), "horizon": config.episode_steps, "hidden": config.hidden,
+                  "members": config.members, "state_dict": module.state_dict()}
     torch.save(checkpoint, work / "value_offline.pt")
     return module, history
 
@@ -303,8 +304,7 @@ def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = 
         with tempfile.TemporaryDirectory(prefix=".sources.", dir=work) as sources:  # CARMEN logs as MCAP
             data = load_logs(config, logs, Path(sources), progress)
             read = time.perf_counter()
-            in_keys = state_keys(data)
-            module, history = train(config, data, in_keys, work, progress)
+            module, history = train(config, data, state_keys(data), work, progress)
             trained = time.perf_counter()
             baselines, baseline_fit = fit_training_baselines(data)
             fitted = time.perf_counter()
@@ -313,7 +313,7 @@ def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = 
             outcomes = [evaluate_log(config, module, baselines, d, work, progress) for d in data]
         results = {
             "config": asdict(config),
-            "state_keys": list(in_keys),
+            "state_keys": list(module.in_keys),
             "train_history": history,
             "baseline_fit": baseline_fit,
             "logs": {d.log.name: o.entry for d, o in zip(data, outcomes)},

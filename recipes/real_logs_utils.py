@@ -26,6 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.data import with_time_left
 from opere_rl.errors import OpereError
 from opere_rl.io.carmen import is_carmen
 from opere_rl.io.convert import carmen_to_mcap
@@ -33,7 +34,7 @@ from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import list_topics, stamp_to_ns
 from opere_rl.io.trajectories import ReadReport
 from opere_rl.metrics import nrmse, r2_score
-from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
+from opere_rl.modules import FiniteHorizonValueNet, MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.online.streams import trajectory_transitions
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
@@ -169,7 +170,9 @@ def read_episodes(path: Path, settings: ReadSettings, gamma: float, *, progress:
 
     The reader cuts the log every ``episode_steps`` steps and starts each
     episode with a fresh map; shorter pieces (the log's tail, pieces cut by a
-    gap) are dropped, so every value is a return over the same horizon.
+    gap) are dropped, so every value is a return over the same horizon, and
+    each step carries ``time_left`` (the steps left of that horizon, 0 after the last:
+    :func:`~opere_rl.data.with_time_left`).
     """
     report = ReadReport(str(path))
     episodes = []
@@ -177,7 +180,7 @@ def read_episodes(path: Path, settings: ReadSettings, gamma: float, *, progress:
         for episode in iter_log_episodes(path, report=report, on_message=lambda _: bar.update(), **settings.options()):
             if episode.shape[0] == settings.episode_steps:
                 episode[keys.MC_RETURN] = mc_returns(episode[keys.NEXT, keys.REWARD], episode[keys.NEXT, keys.DONE], gamma)
-                episodes.append(episode)
+                episodes.append(with_time_left(episode, settings.episode_steps))
     return episodes, report
 
 
@@ -202,12 +205,15 @@ def held_out_count(num_episodes: int, test_fraction: float, log: LogFile, settin
 # The value module and its predictions
 
 
-def make_value_module(in_keys: Sequence[str], hidden: int, members: int, seed: int) -> MinEnsembleValue:
-    """The OPERE min-ensemble on ``in_keys`` (``("map_image",)`` for a map-only state), initialised under ``seed``."""
+def make_value_module(image_keys: Sequence[str], hidden: int, members: int, seed: int, horizon: int) -> MinEnsembleValue:
+    """The OPERE min-ensemble of finite-horizon networks (:class:`~opere_rl.modules.FiniteHorizonValueNet`)
+    on ``image_keys`` (``("map_image",)`` for a map-only state) and ``time_left``, for episodes of
+    ``horizon`` steps, initialised under ``seed``."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return MinEnsembleValue(
-            lambda: DualEncoderValueNet(inputs=tuple(in_keys), hidden=hidden), num_members=members, in_keys=in_keys
+            lambda: FiniteHorizonValueNet(horizon, inputs=tuple(image_keys), hidden=hidden), num_members=members,
+            in_keys=(*image_keys, keys.TIME_LEFT),
         )
 
 

@@ -21,10 +21,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from opere_rl import keys
+from opere_rl.data import with_time_left
 from opere_rl.io import read_trajectory
 from opere_rl.io.convert import carmen_to_mcap
 from opere_rl.io.mcap import stamp_to_ns
-from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, eval_mode
+from opere_rl.modules import FiniteHorizonValueNet, MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import CoverageOnlyPredictor
 from opere_rl.rewards import mc_returns
@@ -88,16 +89,16 @@ def held_out_episodes(excerpt: Path, config: dict, ids: list[int]) -> list:
         episode = trajectory[trajectory[keys.EPISODE] == i]
         assert episode.shape[0] == config["episode_steps"]
         episode[keys.MC_RETURN] = mc_returns(episode[keys.NEXT, keys.REWARD], episode[keys.NEXT, keys.DONE], config["gamma"])
-        episodes.append(episode)
+        episodes.append(with_time_left(episode, config["episode_steps"]))
     return episodes
 
 
 def offline_module(run: Path) -> MinEnsembleValue:
     checkpoint = torch.load(run / "value_offline.pt", weights_only=True)
-    in_keys = tuple(checkpoint["in_keys"])
+    image_keys = tuple(checkpoint["image_keys"])
     module = MinEnsembleValue(
-        lambda: DualEncoderValueNet(inputs=in_keys, hidden=checkpoint["hidden"]),
-        num_members=checkpoint["members"], in_keys=in_keys,
+        lambda: FiniteHorizonValueNet(checkpoint["horizon"], inputs=image_keys, hidden=checkpoint["hidden"]),
+        num_members=checkpoint["members"], in_keys=(*image_keys, keys.TIME_LEFT),
     )
     module.load_state_dict(checkpoint["state_dict"])
     return module.eval()
@@ -120,7 +121,7 @@ def test_the_log_is_cut_into_episodes_that_start_with_a_fresh_map(excerpt):
 
 def test_results_hold_finite_scores_for_the_held_out_episodes(run, results, predictions):
     entry = results["logs"][NAME]
-    assert results["state_keys"] == [keys.MAP_IMAGE]  # CARMEN: no camera, map-only state
+    assert results["state_keys"] == [keys.MAP_IMAGE, keys.TIME_LEFT]  # CARMEN: no camera, map-only state (and the time left)
     assert results["config"] == json.loads((run / "config.json").read_text())
     assert entry["episodes"]["train"] == 10 - TEST_EPISODES and entry["episodes"]["test"] == TEST_EPISODES
     assert entry["episodes"]["test_ids"] == [7, 8, 9]  # the log's last whole episodes
@@ -221,7 +222,7 @@ def test_value_channel_has_each_held_out_step_and_its_predictions(run, excerpt, 
     assert [r["mc_return"] for r in records] == truth.tolist()
     module = offline_module(run)
     with torch.inference_mode(), eval_mode(module):
-        offline = torch.cat([module(e.select(keys.MAP_IMAGE))[keys.STATE_VALUE][:, 0] for e in episodes])
+        offline = torch.cat([module(e.select(keys.MAP_IMAGE, keys.TIME_LEFT))[keys.STATE_VALUE][:, 0] for e in episodes])
     torch.testing.assert_close(torch.tensor([r["offline_value"] for r in records]), offline, rtol=1e-5, atol=1e-5)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
