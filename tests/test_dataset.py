@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -25,6 +27,7 @@ from opere_rl.data import (
     split_episodes,
     transition_sampler,
 )
+from opere_rl.data.dataset import BUILDER_FILE
 from opere_rl.errors import OpereError
 from tests.memory import HAS_PROC, NEEDS_PROC, dataset_mb, figures_in_fresh_process
 
@@ -490,3 +493,29 @@ def test_load_rejects_meta_that_disagrees_with_storage(dataset_path: Path) -> No
     _edit_meta(dataset_path, num_steps=meta["num_steps"], keys=meta["keys"][1:])
     with pytest.raises(OpereError, match="storage keys do not match meta.json"):
         load_dataset(dataset_path)
+
+
+def test_a_new_build_removes_the_folders_of_killed_builds_and_only_those(tmp_path: Path) -> None:
+    """A SIGKILLed build leaves a hidden ``.<name>.*.building`` folder; the next build beside it deletes those
+    whose builder process is gone (or, without a builder file, unchanged for an hour), never a live one's
+    nor another host's."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    host = socket.gethostname()
+    try:
+        folders = {}
+        for name, builder in (("dead", f"{host} {gone.pid}"), ("alive", f"{host} {alive.pid}"), ("elsewhere", f"other-host {gone.pid}"),
+                              ("old", None), ("fresh", None)):
+            folder = tmp_path / f".data.{name}.building"
+            (folder / "chunks").mkdir(parents=True)
+            if builder is not None:
+                (folder / BUILDER_FILE).write_text(builder)
+            folders[name] = folder
+        os.utime(folders["old"], (0, 0))
+        build_dataset(make_trajectory([3, 4]), tmp_path / "data")
+        assert {name for name, folder in folders.items() if folder.exists()} == {"alive", "elsewhere", "fresh"}
+        assert not any(p.name.endswith(".building") and p not in folders.values() for p in tmp_path.iterdir())  # its own is gone too
+    finally:
+        alive.kill()
+        alive.wait()

@@ -25,7 +25,9 @@ import errno
 import json
 import os
 import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Iterable
 from os import PathLike
 from pathlib import Path
@@ -98,7 +100,9 @@ def build_dataset(
     if isinstance(trajectories, TensorDictBase):
         trajectories = [trajectories]
     path.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".building", dir=path.parent))
+    remove_abandoned_builds(path)
+    work = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=BUILDING_SUFFIX, dir=path.parent))
+    (work / BUILDER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}")
     try:
         chunks, schema, num_episodes = _write_chunks(trajectories, work / "chunks", gamma, path)
         built = work / "dataset"
@@ -237,6 +241,42 @@ def _episode_column(data: TensorDictBase | ReplayBuffer) -> torch.Tensor:
     """int64 [N] ``episode`` of a TensorDict or of a replay buffer's storage (no other column is read)."""
     table = data.storage[:] if isinstance(data, ReplayBuffer) else data
     return table.get(EPISODE).as_subclass(torch.Tensor)
+
+
+BUILDING_SUFFIX = ".building"
+BUILDER_FILE = "builder"  # "<host> <pid>" of the process building into the folder
+
+
+def remove_abandoned_builds(path: Path) -> list[Path]:
+    """Delete the hidden ``.<name>.*.building`` folders beside ``path`` left by a build that was killed:
+    those whose builder (named in their ``builder`` file) was a process of this host that is gone, or
+    with no builder file (killed before writing it) that have not changed for an hour. A build of
+    another host (a shared disk) or of a live process is left alone. Returns the folders removed."""
+    removed = []
+    for folder in path.parent.glob(f".{path.name}.*{BUILDING_SUFFIX}"):
+        if folder.is_dir() and _abandoned(folder):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _abandoned(folder: Path) -> bool:
+    try:
+        host, pid = (folder / BUILDER_FILE).read_text().split()
+    except (OSError, ValueError):
+        try:
+            return time.time() - folder.stat().st_mtime > 3600
+        except OSError:
+            return False
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
 
 
 def _check_destination(path: Path, overwrite: bool) -> None:
