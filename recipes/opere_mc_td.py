@@ -166,7 +166,8 @@ class Run:
                     U.save_atomic(curves, self.curves_path)
             return fit
 
-        m, b, horizon = cfg.model, cfg.baselines, cfg.env.max_steps
+        m, b = cfg.model, cfg.baselines
+        horizon = cfg.env.max_steps if m.time_left else None  # None: the paper's image-only network
         scale = U.target_scale(train.get(keys.MC_RETURN)[:])
         models = {
             "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed, horizon), mc("Ours")),

@@ -39,6 +39,7 @@ model:
   hidden: 128
   members: 2         # N_V, the ensemble size
   pretrained: false  # true: torchvision ImageNet weights from the local torch cache
+  time_left: true    # finite-horizon value b(τ) + image residual (false: the paper's image-only network)
 
 train:
   epochs: 6          # at most: the epoch with the lowest validation NRMSE is kept (Ours, single network)
