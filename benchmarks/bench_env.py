@@ -68,19 +68,19 @@ class ExclusiveTimer:
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
-        self._nested: list[float] = []  # per open call: seconds spent in timed calls inside it
+        self.nested_key: list[float] = []  # per open call: seconds spent in timed calls inside it
 
     def wrap(self, function: Callable, category: str) -> Callable:
         def timed(*args: Any, **kwargs: Any) -> Any:
-            self._nested.append(0.0)
+            self.nested_key.append(0.0)
             start = time.perf_counter()
             try:
                 return function(*args, **kwargs)
             finally:
                 elapsed = time.perf_counter() - start
-                self.seconds[category] += elapsed - self._nested.pop()
-                if self._nested:
-                    self._nested[-1] += elapsed
+                self.seconds[category] += elapsed - self.nested_key.pop()
+                if self.nested_key:
+                    self.nested_key[-1] += elapsed
 
         return timed
 

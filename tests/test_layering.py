@@ -18,16 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "opere_rl"
 KNOWN_MODULE_CYCLES = {frozenset({"opere_rl.ope.estimate", "opere_rl.ope.neural"})}
 KNOWN_FOLDER_CYCLES = {frozenset({"opere_rl.io", "opere_rl.mapping"}), frozenset({"opere_rl.ope", "opere_rl.objectives"})}
 #: (importer, module, name) of private names imported across modules today.
-KNOWN_PRIVATE_IMPORTS = {
-    ("opere_rl.envs.rollout", "opere_rl.io.trajectories", "_Tick"),
-    ("opere_rl.online.streams", "opere_rl.io.trajectories", "_Tick"),
-    ("opere_rl.objectives.dice", "opere_rl.objectives.keys", "_nested"),
-    ("opere_rl.objectives.fqe", "opere_rl.objectives.keys", "_nested"),
-    ("opere_rl.objectives.importance", "opere_rl.objectives.keys", "_nested"),
-    ("opere_rl.objectives.value", "opere_rl.objectives.keys", "_nested"),
-    ("opere_rl.objectives.importance", "opere_rl.objectives.value", "_ValueLoss"),
-    ("opere_rl.online.adapter", "opere_rl.objectives.value", "_member_values"),
-}
+KNOWN_PRIVATE_IMPORTS: set[tuple[str, str, str]] = set()
 
 
 def module_name(path: Path) -> str:

@@ -13,7 +13,7 @@ from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.io.mcap import McapSensorWriter
 from opere_rl.io.stream import Decision
-from opere_rl.io.trajectories import _Tick, episode_tensordict
+from opere_rl.io.trajectories import Tick, episode_tensordict
 
 #: A policy: observation → (action, behaviour probabilities float [K]).
 Policy = Callable[[dict, np.random.Generator], tuple[int, np.ndarray]]
@@ -54,12 +54,12 @@ def run_episode(
     rng = np.random.default_rng([seed, 1])
     observation, _ = env.reset(seed=seed)
     _record(writer, env, time_offset_s)
-    ticks: list[_Tick] = []
+    ticks: list[Tick] = []
     stamp = 0.0
     while True:
         action, probs = policy(observation, rng)
         decision = Decision(stamp + time_offset_s, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], action, probs)
-        ticks.append(_Tick(observation, decision))
+        ticks.append(Tick(observation, decision))
         if writer is not None:
             writer.write(decision)
         observation, _, terminated, truncated, info = env.step(action)
@@ -68,7 +68,7 @@ def run_episode(
         if terminated or truncated:
             end = "terminated" if terminated else "truncated"
             final = Decision(stamp + time_offset_s, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], -1, end=end)
-            ticks.append(_Tick(observation, final))
+            ticks.append(Tick(observation, final))
             if writer is not None:
                 writer.write(final)
             return episode_tensordict(ticks, episode=episode, truncated=truncated, weights=env.reward_weights)

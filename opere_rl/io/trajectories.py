@@ -122,7 +122,7 @@ class ReadReport:
 
 
 @dataclass
-class _Tick:
+class Tick:
     """One decision step's observation (and the decision taken there, if logged), and its log time where kept."""
 
     observation: dict[str, np.ndarray]
@@ -220,7 +220,7 @@ class TrajectoryBuilder:
         self._last = self._sensors.last
         self._next_tick: float | None = None
         self._in_gap = False
-        self._ticks: list[_Tick] = []
+        self._ticks: list[Tick] = []
 
     # ---- feeding ------------------------------------------------------------
     def feed(self, message: SensorMessage) -> list[TensorDict]:
@@ -291,7 +291,7 @@ class TrajectoryBuilder:
         if self._sensors.pose is None or (self._camera and self._sensors.frame is None):
             return finished
         observation = self._sensors.observation(camera=self._camera, decision=decision)
-        self._ticks.append(_Tick(observation, decision, stamp if self.options.stamps else None))
+        self._ticks.append(Tick(observation, decision, stamp if self.options.stamps else None))
         if self.options.episode_steps is not None and len(self._ticks) > self.options.episode_steps:
             finished += self._close_episode(truncated=False)
         return finished
@@ -326,7 +326,7 @@ def square_image(image: np.ndarray, size: int) -> np.ndarray:
     return chw.squeeze(0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def episode_tensordict(ticks: list[_Tick], *, episode: int, truncated: bool, weights: RewardWeights) -> TensorDict:
+def episode_tensordict(ticks: list[Tick], *, episode: int, truncated: bool, weights: RewardWeights) -> TensorDict:
     """Stack T+1 ticks into T transitions (flat [T], the key contract).
 
     Step t holds tick t's observation, the decision taken there (if logged),

@@ -39,7 +39,7 @@ from torchrl.objectives import LossModule
 
 from opere_rl.keys import ACTION, CANDIDATE_MASK, DONE, NEXT, REWARD, STEP, TARGET_ACTION_PROBS, TERMINATED
 from opere_rl.objectives.fqe import fqe_state_value, run_functional
-from opere_rl.objectives.keys import InKeysFromTensorKeys, _nested
+from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 
 #: Regularisation settings of the named DICE estimators (keyword arguments of :class:`DICELoss`).
 DICE_VARIANTS: dict[str, dict[str, float | bool]] = {
@@ -143,7 +143,7 @@ class DICELoss(InKeysFromTensorKeys, LossModule):
         obs = [*self.nu_network.in_keys, *self.zeta_network.in_keys]
         nexts = (k.action_probs, k.candidate_mask, k.reward, k.done, k.terminated, *self.nu_network.in_keys)
         roots = [k.action, k.step, k.action_probs, k.candidate_mask, *obs]
-        return [*roots, *(_nested(NEXT, x) for x in nexts)]
+        return [*roots, *(nested_key(NEXT, x) for x in nexts)]
 
     def _nu(self, tensordict: TensorDictBase) -> torch.Tensor:
         return run_functional(self.nu_network, self.nu_network_params, tensordict).get(self.tensor_keys.nu)

@@ -21,7 +21,7 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, 
 
 from opere_rl.keys import ACTION, CANDIDATE_MASK, DONE, NEXT, REWARD, TARGET_ACTION_PROBS, TERMINATED
 from opere_rl.modules.value import eval_mode
-from opere_rl.objectives.keys import InKeysFromTensorKeys, _nested
+from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 from opere_rl.objectives.value import LossFunction, Reduction
 
 ACTION_VALUE = "action_value"
@@ -162,7 +162,7 @@ class FQELoss(InKeysFromTensorKeys, LossModule):
     def _compute_in_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
         nexts = (keys.action_probs, keys.reward, keys.done, keys.terminated, *self.q_network.in_keys)
-        return [keys.action, *self.q_network.in_keys, *(_nested(NEXT, k) for k in nexts)]
+        return [keys.action, *self.q_network.in_keys, *(nested_key(NEXT, k) for k in nexts)]
 
     def targets(self, tensordict: TensorDictBase) -> torch.Tensor:
         """FQE targets ``[..., 1]`` (no gradient; target network in eval mode meanwhile)."""
@@ -173,7 +173,7 @@ class FQELoss(InKeysFromTensorKeys, LossModule):
             next_value = fqe_state_value(next_q, next_td.get(keys.action_probs), next_td.get(keys.candidate_mask, default=None))
             done = next_td.get(keys.done)
             flags = {keys.reward: next_td.get(keys.reward), keys.done: done, keys.terminated: next_td.get(keys.terminated, default=done)}
-            estimator_input = TensorDict({_nested(NEXT, k): v for k, v in flags.items()}, batch_size=tensordict.batch_size)
+            estimator_input = TensorDict({nested_key(NEXT, k): v for k, v in flags.items()}, batch_size=tensordict.batch_size)
             return self.value_estimator.value_estimate(estimator_input, next_value=next_value)
 
     @dispatch

@@ -22,8 +22,8 @@ from tensordict.utils import NestedKey
 
 from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, REWARD, STATE_VALUE, TARGET_ACTION_PROBS
 from opere_rl.ope.episodes import episode_lengths, episode_mask, episode_of_step, pad_episodes, step_in_episode
-from opere_rl.objectives.keys import _nested
-from opere_rl.objectives.value import LossFunction, Reduction, _ValueLoss
+from opere_rl.objectives.keys import nested_key
+from opere_rl.objectives.value import LossFunction, Reduction, ValueLossBase
 
 
 def importance_weighted_returns(
@@ -55,7 +55,7 @@ def importance_weighted_returns(
     return returns[episode_of_step(lengths), step_in_episode(lengths)]
 
 
-class ISValueLoss(_ValueLoss):
+class ISValueLoss(ValueLossBase):
     """Every member (or the value network) regressed on the importance-weighted return G_t (module docstring).
 
     The batch must hold whole episodes (flat, contiguous, in time order): G_t
@@ -126,7 +126,7 @@ class ISValueLoss(_ValueLoss):
 
     def _target_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
-        return [keys.action, keys.action_log_prob, keys.action_probs, keys.episode, _nested(NEXT, keys.reward)]
+        return [keys.action, keys.action_log_prob, keys.action_probs, keys.episode, nested_key(NEXT, keys.reward)]
 
     def ratios(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``[N]``: ρ_t = π(a_t|s_t) / π_B(a_t|s_t), clipped at ``clip``."""

@@ -5,7 +5,8 @@ from __future__ import annotations
 from tensordict.utils import NestedKey
 
 
-def _nested(prefix: str, key: NestedKey) -> tuple[str, ...]:
+def nested_key(prefix: str, key: NestedKey) -> tuple[str, ...]:
+    """``key`` under ``prefix``: ``("next", "reward")`` from ``"next"`` and ``"reward"`` (or a nested key)."""
     return (prefix, key) if isinstance(key, str) else (prefix, *key)
 
 

@@ -21,19 +21,19 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, 
 
 from opere_rl.keys import DONE, MC_RETURN, NEXT, REWARD, STATE_VALUE, TERMINATED
 from opere_rl.modules.value import eval_mode
-from opere_rl.objectives.keys import InKeysFromTensorKeys, _nested
+from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 
 LossFunction = Literal["l1", "l2", "smooth_l1"]
 Reduction = Literal["mean", "sum", "none"]
 
 
-def _member_values(tensordict: TensorDictBase, value_key: NestedKey, members_key: NestedKey) -> torch.Tensor:
+def member_values_of(tensordict: TensorDictBase, value_key: NestedKey, members_key: NestedKey) -> torch.Tensor:
     """``[..., E, 1]`` member values; a lone ``value`` ``[..., 1]`` is one member."""
     members = tensordict.get(members_key, default=None)
     return tensordict.get(value_key).unsqueeze(-2) if members is None else members
 
 
-class _ValueLoss(InKeysFromTensorKeys, LossModule):
+class ValueLossBase(InKeysFromTensorKeys, LossModule):
     """Shared plumbing: the functional value network, its in_keys and the member regression."""
 
     value_network: TensorDictModuleBase
@@ -56,7 +56,7 @@ class _ValueLoss(InKeysFromTensorKeys, LossModule):
         """Run the value network (its current mode, with gradients) on a shallow copy: ``[..., E, 1]``."""
         with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
             out = self.value_network(tensordict.copy())
-        return _member_values(out, self.tensor_keys.value, self.tensor_keys.value_members)
+        return member_values_of(out, self.tensor_keys.value, self.tensor_keys.value_members)
 
     def _regression(self, members: torch.Tensor, targets: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
         """Per-member distance to ``targets`` (both ``[..., E, 1]``), mean over members, then reduced
@@ -65,7 +65,7 @@ class _ValueLoss(InKeysFromTensorKeys, LossModule):
         return self._reduce_loss(loss, tensordict)
 
 
-class MCValueLoss(_ValueLoss):
+class MCValueLoss(ValueLossBase):
     """Monte-Carlo value regression: every member on ``mc_return``.
 
     Reads the value network's ``in_keys`` and ``mc_return`` ``[..., 1]``.
@@ -128,7 +128,7 @@ class MCValueLoss(_ValueLoss):
         )
 
 
-class TD0ValueLoss(_ValueLoss):
+class TD0ValueLoss(ValueLossBase):
     """Semi-gradient TD(0): member e regresses on ``r + gamma (1 - terminated) V_e(s')``.
 
     Each member bootstraps from itself. Next-state values are computed under
@@ -204,7 +204,7 @@ class TD0ValueLoss(_ValueLoss):
 
     def _target_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
-        return [_nested(NEXT, k) for k in (keys.reward, keys.done, keys.terminated, *self.value_network.in_keys)]
+        return [nested_key(NEXT, k) for k in (keys.reward, keys.done, keys.terminated, *self.value_network.in_keys)]
 
     def targets(self, tensordict: TensorDictBase, next_values: torch.Tensor | None = None) -> torch.Tensor:
         """Per-member TD(0) targets ``[..., E, 1]`` (no gradient; network in eval mode meanwhile).
@@ -227,7 +227,7 @@ class TD0ValueLoss(_ValueLoss):
         flags = {keys.reward: next_td.get(keys.reward), keys.done: done, keys.terminated: terminated}
         estimator_input = TensorDict(batch_size=batch)
         for key, value in flags.items():  # members as an extra batch dimension
-            estimator_input.set(_nested(NEXT, key), value.unsqueeze(-2).expand(*batch, *value.shape[len(batch) - 1 :]))
+            estimator_input.set(nested_key(NEXT, key), value.unsqueeze(-2).expand(*batch, *value.shape[len(batch) - 1 :]))
         with torch.no_grad():
             return self.value_estimator.value_estimate(estimator_input, next_value=next_values)
 

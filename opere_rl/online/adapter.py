@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from opere_rl.keys import NEXT
 from opere_rl.modules.value import eval_mode
-from opere_rl.objectives.value import TD0ValueLoss, _member_values
+from opere_rl.objectives.value import TD0ValueLoss, member_values_of
 from opere_rl.online.guard import DEFAULT_BAND_STDS, ValueBand, WeightSnapshot
 from opere_rl.training import module_device, torch_threads
 
@@ -245,7 +245,7 @@ class OnlineTDAdapter:
         keys = self.loss.tensor_keys
         with torch.no_grad(), eval_mode(self.module):
             out = self.module(tensordict.copy())
-            return out.get(keys.value), _member_values(out, keys.value, keys.value_members)
+            return out.get(keys.value), member_values_of(out, keys.value, keys.value_members)
 
     def _pair_values(self, transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """One forward pass of θ' (its current mode, with gradient) on the stacked (s, s') of a transition ``[1]``.
@@ -259,7 +259,7 @@ class OnlineTDAdapter:
             pair.set(key, torch.cat([transition.get(key), next_td.get(key)]))
         out = self.module(pair)
         keys = self.loss.tensor_keys
-        members = _member_values(out, keys.value, keys.value_members)
+        members = member_values_of(out, keys.value, keys.value_members)
         return members, out.get(keys.value)[:1].detach()
 
     def _fused_loss(self, transition: TensorDictBase, members: torch.Tensor) -> torch.Tensor:

@@ -13,7 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from opere_rl import keys
 from opere_rl.io.stream import Decision
-from opere_rl.io.trajectories import _Tick, episode_tensordict
+from opere_rl.io.trajectories import Tick, episode_tensordict
 
 
 def trajectory_transitions(trajectory: TensorDictBase) -> Iterator[TensorDictBase]:
@@ -49,7 +49,7 @@ def env_transitions(env, policy, *, seed: int, episode: int = 0) -> Iterator[Ten
         next_observation, _, terminated, truncated, info = env.step(action)
         stamp = info["time_s"]
         transition = episode_tensordict(
-            [_Tick(observation, decision), _Tick(next_observation, None)],
+            [Tick(observation, decision), Tick(next_observation, None)],
             episode=episode,
             truncated=truncated,
             weights=env.reward_weights,
