@@ -42,7 +42,7 @@ def run_once(log: Path, work: Path) -> dict:
     from opere_rl.io.convert import carmen_to_mcap
     from opere_rl.io.logs import iter_log_episodes
     from opere_rl.io.mcap import iter_sensor_stream
-    from opere_rl.io.stream import LaserScan
+    from opere_rl.messages import LaserScan
     from opere_rl.io.trajectories import ReadReport
 
     mcap_path = work / "log.mcap"

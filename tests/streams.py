@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from opere_rl.io.stream import CameraFrame, Decision, Detection, Detections, LaserScan, Pose2D
+from opere_rl.messages import CameraFrame, Decision, Detection, Detections, LaserScan, Pose2D
 
 HALF_WIDTH = 1.0  # the corridor's walls are at y = ±1 m
 

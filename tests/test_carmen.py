@@ -12,7 +12,8 @@ import pytest
 
 from opere_rl.errors import OpereError
 from opere_rl.io.carmen import CarmenStats, is_carmen, iter_carmen
-from opere_rl.io.stream import LaserScan, Pose2D, reorder_by_stamp
+from opere_rl.messages import LaserScan, Pose2D
+from opere_rl.io.stream import reorder_by_stamp
 
 
 def flaser(ranges: list[float], laser: tuple[float, float, float], odom: tuple[float, float, float], stamp: float) -> str:

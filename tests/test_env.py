@@ -24,7 +24,7 @@ def small_world() -> World:
     occupied[:2], occupied[-2:], occupied[:, :2], occupied[:, -2:] = True, True, True, True
     occupied[:, 61:63] = True
     occupied[17:27, 61:63] = False  # the door
-    from opere_rl.io.stream import Pose2D
+    from opere_rl.messages import Pose2D
 
     world = World.from_array(occupied, 0.1, name="two-rooms")
     return World(world.occupied, world.free, 0.1, name="two-rooms", start=Pose2D(0.0, 2.0, 2.0, 0.0))
@@ -173,7 +173,7 @@ def test_explores_a_real_kth_floor_plan(shared_data):
 def u_corridor_env() -> ExplorationEnv:
     """A 40 × 8 m hall split by a wall along its length, open only at its far end (x > 38 m): the
     two arms are 3 m apart through the wall and ~75 m apart around it. The map is set to the truth."""
-    from opere_rl.io.stream import Pose2D
+    from opere_rl.messages import Pose2D
 
     occupied = np.zeros((80, 400), dtype=bool)
     occupied[:2], occupied[-2:], occupied[:, :2], occupied[:, -2:] = True, True, True, True

@@ -25,7 +25,7 @@ import zstandard
 from opere_rl.errors import OpereError
 from opere_rl.io import ros2_msgs
 from opere_rl.io.mcap import TopicMap, iter_sensor_stream, list_topics
-from opere_rl.io.stream import CameraFrame, LaserScan, PointCloud, Pose2D
+from opere_rl.messages import CameraFrame, LaserScan, PointCloud, Pose2D
 from tests.images import png_declaring
 from tests.memory import HAS_PROC, NEEDS_PROC, RSS_MB_SOURCE
 

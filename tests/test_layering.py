@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "opere_rl"
 
 #: Strongly connected components of today's graph of modules (files) and of folders (issue 16 removes them).
 KNOWN_MODULE_CYCLES = {frozenset({"opere_rl.ope.estimate", "opere_rl.ope.neural"})}
-KNOWN_FOLDER_CYCLES = {frozenset({"opere_rl.io", "opere_rl.mapping"}), frozenset({"opere_rl.ope", "opere_rl.objectives"})}
+KNOWN_FOLDER_CYCLES = {frozenset({"opere_rl.ope", "opere_rl.objectives"})}
 #: (importer, module, name) of private names imported across modules today.
 KNOWN_PRIVATE_IMPORTS: set[tuple[str, str, str]] = set()
 

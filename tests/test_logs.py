@@ -15,7 +15,7 @@ from opere_rl.errors import OpereError
 from opere_rl.io import TopicMap, read_trajectory, read_trajectory_with_report
 from opere_rl.io.convert import carmen_to_mcap
 from opere_rl.io.mcap import write_mcap
-from opere_rl.io.stream import PointCloud, Pose2D
+from opere_rl.messages import PointCloud, Pose2D
 from tests.streams import corridor_stream
 
 

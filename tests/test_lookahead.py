@@ -17,7 +17,7 @@ from opere_rl.envs.lookahead import (
 from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.sensors import cast_ranges
 from opere_rl.envs.worlds import World
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 from opere_rl.mapping.state import ExplorationMapper, MappingOptions, map_image
 from tests.test_env import small_world
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from opere_rl import keys
-from opere_rl.io.stream import Detection, Detections, LaserScan, PointCloud, Pose2D
+from opere_rl.messages import Detection, Detections, LaserScan, PointCloud, Pose2D
 from opere_rl.mapping import (
     CandidateOptions,
     ExplorationMapper,

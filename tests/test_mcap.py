@@ -41,16 +41,7 @@ from opere_rl.io.mcap import (
     stamp_to_ns,
     write_mcap,
 )
-from opere_rl.io.stream import (
-    CameraFrame,
-    Decision,
-    Detection,
-    Detections,
-    LaserScan,
-    OccupancyMap,
-    PointCloud,
-    Pose2D,
-)
+from opere_rl.messages import CameraFrame, Decision, Detection, Detections, LaserScan, OccupancyMap, PointCloud, Pose2D
 
 T0 = 1_700_000_000.0  # a Unix time: float64 is coarser than 1 ns here, so stamps round-trip exactly
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from opere_rl.io.stream import LaserScan, PointCloud, Pose2D
+from opere_rl.messages import LaserScan, PointCloud, Pose2D
 from opere_rl.mapping.pointcloud import pointcloud_to_scan
 from opere_rl.mapping.state import ExplorationMapper, MappingOptions
 

@@ -10,7 +10,7 @@ from mcap.writer import Writer
 
 from opere_rl.io import ros2_msgs
 from opere_rl.io.mcap import TopicMap, iter_sensor_stream
-from opere_rl.io.stream import LaserScan, Pose2D
+from opere_rl.messages import LaserScan, Pose2D
 from opere_rl.io.trajectories import SensorState
 
 ROOM = (-3.04, 4.03, -2.47, 3.06)  # walls (x min, x max, y min, y max), off the 0.1 m cell boundaries

@@ -7,7 +7,7 @@ import pytest
 
 from opere_rl.envs import World, make_world
 from opere_rl.envs.sensors import camera_visible_cells, cast_ranges, objects_in_view, simulate_scan
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 
 RES = 0.1
 # Readings are stored as float32 (LaserScan): half an ulp at 32 m is 1.9e-6 m. Where a wall's

@@ -8,7 +8,8 @@ import torch
 
 from opere_rl import keys
 from opere_rl.errors import OpereError
-from opere_rl.io.stream import Pose2D, reorder_by_stamp
+from opere_rl.messages import Pose2D
+from opere_rl.io.stream import reorder_by_stamp
 from opere_rl.io.trajectories import ReadReport, TrajectoryOptions, build_episodes, square_image
 from opere_rl.rewards import RewardWeights
 from tests.streams import corridor_stream

@@ -30,7 +30,7 @@ from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.sensors import cast_ranges, objects_in_view, scan_layout, scan_with_ranges
 from opere_rl.envs.topdown import render_topdown
 from opere_rl.envs.worlds import World, make_world
-from opere_rl.io.stream import CameraFrame, Detection, Detections, LaserScan, Pose2D, SensorMessage
+from opere_rl.messages import CameraFrame, Detection, Detections, LaserScan, Pose2D, SensorMessage
 from opere_rl.io.trajectories import SensorState, TrajectoryOptions
 from opere_rl.mapping.frontiers import CandidateOptions, candidate_viewpoints
 from opere_rl.mapping.raycast import traverse

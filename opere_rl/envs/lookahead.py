@@ -35,7 +35,7 @@ import numpy as np
 from opere_rl import keys
 from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.worlds import World
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 from opere_rl.mapping.frontiers import LocalView, local_view
 from opere_rl.mapping.grid import OccupancyGrid, wrap_angle
 from opere_rl.mapping.state import ExplorationMapper, map_image

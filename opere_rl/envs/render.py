@@ -18,7 +18,7 @@ import numpy as np
 
 from opere_rl.envs.sensors import cast_ranges
 from opere_rl.envs.worlds import World
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 
 _PALETTE = np.array(
     [

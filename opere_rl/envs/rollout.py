@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.io.mcap import McapSensorWriter
-from opere_rl.io.stream import Decision
+from opere_rl.messages import Decision
 from opere_rl.io.trajectories import Tick, episode_tensordict
 
 #: A policy: observation → (action, behaviour probabilities float [K]).

@@ -16,7 +16,7 @@ from weakref import WeakKeyDictionary
 import numpy as np
 
 from opere_rl.envs.worlds import World
-from opere_rl.io.stream import LaserScan, Pose2D
+from opere_rl.messages import LaserScan, Pose2D
 from opere_rl.mapping.grid import visible_cells, wrap_angle
 from opere_rl.mapping.raycast import RayCells, first_blocked_prefix, traverse
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from opere_rl import keys
 from opere_rl.envs.worlds import World
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 from opere_rl.mapping.grid import OccupancyGrid
 
 _WALL, _FREE, _OUTSIDE = (60, 60, 60), (235, 235, 235), (255, 255, 255)

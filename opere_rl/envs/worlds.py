@@ -27,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from opere_rl.errors import OpereError
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 
 #: The clearance (metres) of every procedural world's start pose.
 START_CLEARANCE_M = 0.5

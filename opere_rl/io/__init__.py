@@ -1,8 +1,8 @@
-"""Robot log I/O: the sensor stream, ROS 2 MCAP, CARMEN logs, trajectories.
+"""Robot log I/O: the sensor stream in time order, ROS 2 MCAP, CARMEN logs, trajectories.
 
 ``read_trajectory``, ``iter_log_episodes``, ``TopicMap`` and friends are
-imported lazily, so that the mapping core can import the stream types from
-here without pulling in the readers.
+imported lazily: importing one reader does not load the others. The message
+types they yield live below, in :mod:`opere_rl.messages`.
 """
 
 from importlib import import_module

@@ -4,10 +4,10 @@ One message a line, ``#`` lines are comments. Two message types are read:
 
 - ``FLASER n r1 .. rn x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp``:
   a front laser scan over 180°, first beam at -90°, with the laser and the
-  odometry pose. It yields a :class:`~opere_rl.io.stream.Pose2D` (the odometry
-  pose at the scan's stamp), then a :class:`~opere_rl.io.stream.LaserScan`.
+  odometry pose. It yields a :class:`~opere_rl.messages.Pose2D` (the odometry
+  pose at the scan's stamp), then a :class:`~opere_rl.messages.LaserScan`.
 - ``ODOM x y theta tv rv accel ipc_timestamp ipc_hostname logger_timestamp``:
-  a :class:`~opere_rl.io.stream.Pose2D` in the ``odom`` frame.
+  a :class:`~opere_rl.messages.Pose2D` in the ``odom`` frame.
 
 ``PARAM name value ...`` lines are kept in :class:`CarmenStats`; ``SYNC`` and
 every other message type (``RLASER``, ``RAWLASER1``, ``TRUEPOS``, ...) are
@@ -29,7 +29,7 @@ from typing import IO, Iterator
 import numpy as np
 
 from opere_rl.errors import OpereError
-from opere_rl.io.stream import LaserScan, Pose2D, SensorMessage
+from opere_rl.messages import LaserScan, Pose2D, SensorMessage
 
 _BZ2_MAGIC = b"BZh"
 #: Fields after the readings of a FLASER line: laser pose, odometry pose, ipc_timestamp, ipc_hostname, logger_timestamp.

@@ -7,7 +7,8 @@ from typing import Callable
 
 from opere_rl.io.carmen import CarmenStats, iter_carmen
 from opere_rl.io.mcap import write_mcap
-from opere_rl.io.stream import SensorMessage, reorder_by_stamp
+from opere_rl.messages import SensorMessage
+from opere_rl.io.stream import reorder_by_stamp
 
 
 def carmen_to_mcap(

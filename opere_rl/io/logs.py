@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from opere_rl.errors import OpereError
 from opere_rl.io.carmen import is_carmen, iter_carmen
 from opere_rl.io.mcap import DEFAULT_TOPICS, ReadStats, TopicMap, iter_sensor_stream, list_topics
-from opere_rl.io.stream import SensorMessage, SensorStream
+from opere_rl.messages import SensorMessage, SensorStream
 from opere_rl.io.trajectories import ReadReport, build_episodes, concatenate, trajectory_options
 
 

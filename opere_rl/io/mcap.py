@@ -52,17 +52,7 @@ from mcap.writer import CompressionType, Writer
 
 from opere_rl.errors import OpereError
 from opere_rl.io import ros2_msgs
-from opere_rl.io.stream import (
-    CameraFrame,
-    Decision,
-    Detection,
-    Detections,
-    LaserScan,
-    OccupancyMap,
-    PointCloud,
-    Pose2D,
-    SensorMessage,
-)
+from opere_rl.messages import CameraFrame, Decision, Detection, Detections, LaserScan, OccupancyMap, PointCloud, Pose2D, SensorMessage
 from opere_rl.keys import NUM_CANDIDATE_FEATURES
 
 _NS_PER_S = 1_000_000_000

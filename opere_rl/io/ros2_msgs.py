@@ -1,7 +1,7 @@
 """Standard ROS 2 messages: their definitions and fast CDR codecs.
 
 The codecs convert between CDR payloads and the sensor-stream dataclasses of
-:mod:`opere_rl.io.stream` with ``struct`` and ``numpy.frombuffer`` (about ten
+:mod:`opere_rl.messages` with ``struct`` and ``numpy.frombuffer`` (about ten
 times faster than mcap_ros2's generic decoder); container handling is in
 :mod:`opere_rl.io.mcap`.
 
@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from opere_rl.io.stream import CameraFrame, LaserScan, OccupancyMap, PointCloud, Pose2D
+from opere_rl.messages import CameraFrame, LaserScan, OccupancyMap, PointCloud, Pose2D
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"

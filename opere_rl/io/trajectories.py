@@ -3,7 +3,7 @@
 :class:`TrajectoryBuilder` folds a time-ordered sensor stream into the mapping
 core and cuts it into decision steps:
 
-- with a decision channel, one step per :class:`~opere_rl.io.stream.Decision`
+- with a decision channel, one step per :class:`~opere_rl.messages.Decision`
   (the planner's own clock; its candidates and chosen index become the step's
   ``candidates``, ``candidate_mask``, ``action``, ``action_log_prob`` and
   ``action_probs``); the last decision of an episode gives its final state;
@@ -38,16 +38,8 @@ from tensordict import TensorDict
 
 from opere_rl import keys
 from opere_rl.errors import OpereError
-from opere_rl.io.stream import (
-    CameraFrame,
-    Decision,
-    Detections,
-    LaserScan,
-    PointCloud,
-    Pose2D,
-    SensorMessage,
-    reorder_by_stamp,
-)
+from opere_rl.messages import CameraFrame, Decision, Detections, LaserScan, PointCloud, Pose2D, SensorMessage
+from opere_rl.io.stream import reorder_by_stamp
 from opere_rl.mapping.frontiers import ViewpointFilter
 from opere_rl.mapping.pointcloud import pointcloud_to_scan
 from opere_rl.mapping.state import ExplorationMapper, MappingOptions

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import ndimage
 
-from opere_rl.io.stream import Pose2D
+from opere_rl.messages import Pose2D
 from opere_rl.keys import NUM_CANDIDATE_FEATURES
 from opere_rl.mapping.grid import OccupancyGrid, true_cells, wrap_angle
 

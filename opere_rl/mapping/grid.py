@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from opere_rl.io.stream import LaserScan, Pose2D
+from opere_rl.messages import LaserScan, Pose2D
 from opere_rl.mapping.raycast import RayCells, first_blocked_prefix, traverse
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from opere_rl.io.stream import LaserScan, PointCloud
+from opere_rl.messages import LaserScan, PointCloud
 
 
 def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float = 0.1, range_max: float = 30.0) -> LaserScan:

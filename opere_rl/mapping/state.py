@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from opere_rl import keys
-from opere_rl.io.stream import Detections, LaserScan, Pose2D
+from opere_rl.messages import Detections, LaserScan, Pose2D
 from opere_rl.mapping.frontiers import CandidateOptions, LocalView, ViewpointFilter, candidate_viewpoints, local_view
 from opere_rl.mapping.grid import LogOddsModel, OccupancyGrid
 

@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from opere_rl import keys
-from opere_rl.io.stream import Decision
+from opere_rl.messages import Decision
 from opere_rl.io.trajectories import Tick, episode_tensordict
 
 

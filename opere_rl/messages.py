@@ -1,0 +1,170 @@
+"""The message and sensor types at the bottom of the package: what a robot log and the simulator both produce.
+
+A sensor stream is an iterator of these messages in time order (non-decreasing
+``stamp``, seconds). Readers (:mod:`opere_rl.io.carmen`, :mod:`opere_rl.io.mcap`)
+yield them, the MCAP writer writes them, the mapping core (:mod:`opere_rl.mapping`)
+consumes them and :mod:`opere_rl.io.trajectories` turns them into TensorDict
+trajectories. No I/O here: this module imports nothing of the package.
+
+Every message is a small frozen dataclass holding numpy arrays; angles are
+radians, distances metres, poses 2D in the world (odometry or map) frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Union
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LaserScan:
+    """A planar range scan (``sensor_msgs/msg/LaserScan`` semantics, ROS REP 117).
+
+    ``ranges`` float32 [N]: beam i points at ``angle_min + i * angle_increment``
+    in the sensor frame. NaN: invalid reading. +inf: no return within
+    ``range_max``. -inf: too close. Values outside [range_min, range_max] are
+    not hits. The angle and range limits are held at float32 precision, as the
+    ROS message stores them, so a scan means the same before and after an
+    MCAP round trip.
+
+    ``mount``: the sensor's pose (x, y, yaw) in the robot's base frame (from
+    TF ``base_link -> laser`` where the log has it; the MCAP writer does not
+    store it); maps are built from the robot's pose composed with it.
+    """
+
+    stamp: float
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    ranges: np.ndarray
+    frame_id: str = "laser"
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for name in ("angle_min", "angle_increment", "range_min", "range_max"):
+            object.__setattr__(self, name, float(np.float32(getattr(self, name))))
+        object.__setattr__(self, "ranges", np.asarray(self.ranges, dtype=np.float32))
+
+    @property
+    def angles(self) -> np.ndarray:
+        """float64 [N] beam angles in the sensor frame."""
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A 3D LiDAR sweep (from ``sensor_msgs/msg/PointCloud2``): points float32 [N, 3]
+    in the sensor frame, whose pose (x, y, yaw) in the robot's base frame is
+    ``mount`` (as :class:`LaserScan`'s)."""
+
+    stamp: float
+    points: np.ndarray
+    frame_id: str = "lidar"
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    """The robot's planar pose at ``stamp`` (from Odometry, TF or a CARMEN line)."""
+
+    stamp: float
+    x: float
+    y: float
+    yaw: float
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+
+    def as_array(self) -> np.ndarray:
+        """float32 [3]: x, y, yaw."""
+        return np.array([self.x, self.y, self.yaw], dtype=np.float32)
+
+    def then(self, mount: tuple[float, float, float], child_frame_id: str) -> Pose2D:
+        """The pose of a frame mounted at ``mount`` (x, y, yaw in this pose's child frame)."""
+        x, y, yaw = mount
+        if x == y == yaw == 0.0:
+            return self
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        heading = float(np.arctan2(np.sin(self.yaw + yaw), np.cos(self.yaw + yaw)))
+        return Pose2D(self.stamp, self.x + c * x - s * y, self.y + s * x + c * y, heading, self.frame_id, child_frame_id)
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """A camera image: ``image`` uint8 [H, W, 3] RGB (mono images are repeated)."""
+
+    stamp: float
+    image: np.ndarray
+    frame_id: str = "camera"
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected object: a stable id, a label, and its world position."""
+
+    object_id: int
+    label: str = "object"
+    x: float = float("nan")
+    y: float = float("nan")
+
+
+@dataclass(frozen=True)
+class Detections:
+    """The objects detected at ``stamp`` (JSON channel ``/exploration/detections``)."""
+
+    stamp: float
+    objects: tuple[Detection, ...] = ()
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A global-planner decision (JSON channel ``/exploration/decision``).
+
+    ``candidates`` float32 [K, F] (robot frame, features in
+    :data:`opere_rl.keys.CANDIDATE_FEATURES` order), ``mask`` bool [K],
+    ``action`` the chosen index, ``probs`` float32 [K] the behaviour policy's
+    probabilities (empty where not logged).
+
+    A decision with ``end`` set ("terminated" or "truncated") marks the final
+    state of an episode: no action is taken there (``action`` is -1).
+    """
+
+    stamp: float
+    candidates: np.ndarray
+    mask: np.ndarray
+    action: int
+    probs: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    end: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.end not in (None, "terminated", "truncated"):
+            raise ValueError(f"Decision.end must be None, 'terminated' or 'truncated', got {self.end!r}")
+
+    @property
+    def action_log_prob(self) -> float:
+        """log π_B(action), NaN where the probabilities were not logged."""
+        if self.probs.size == 0:
+            return float("nan")
+        return float(np.log(max(float(self.probs[self.action]), 1e-38)))
+
+
+@dataclass(frozen=True)
+class OccupancyMap:
+    """A map snapshot (``nav_msgs/msg/OccupancyGrid`` semantics).
+
+    ``data`` int8 [H, W], row-major from the origin: -1 unknown, 0..100
+    occupancy probability in percent. ``origin`` is the world (x, y) of cell
+    (0, 0)'s corner, ``resolution`` metres per cell.
+    """
+
+    stamp: float
+    resolution: float
+    origin: tuple[float, float]
+    data: np.ndarray
+    frame_id: str = "map"
+
+
+SensorMessage = Union[LaserScan, PointCloud, Pose2D, CameraFrame, Detections, Decision, OccupancyMap]
+SensorStream = Iterator[SensorMessage]
