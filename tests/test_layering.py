@@ -2,9 +2,8 @@
 imported from another module (issue 16's rules, which hold for every change).
 
 The graph is read from the source (``ast``: every ``import``/``from … import`` of an ``opere_rl``
-module, at any depth of the file). The cycles and private imports that exist today are listed
-below: the test fails on any that is not, and on any listed one that has gone (shrink the lists
-as the layering is fixed, so that it can never come back).
+module, at any depth of the file, ``TYPE_CHECKING`` blocks included). Tolerated exceptions would be
+listed below (none are): the test fails on any other, and on a listed one that has gone.
 """
 
 from __future__ import annotations
@@ -14,10 +13,10 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "opere_rl"
 
-#: Strongly connected components of today's graph of modules (files) and of folders (issue 16 removes them).
-KNOWN_MODULE_CYCLES = {frozenset({"opere_rl.ope.estimate", "opere_rl.ope.neural"})}
-KNOWN_FOLDER_CYCLES = {frozenset({"opere_rl.ope", "opere_rl.objectives"})}
-#: (importer, module, name) of private names imported across modules today.
+#: Strongly connected components of the graph of modules (files) and of folders that are tolerated: none.
+KNOWN_MODULE_CYCLES: set[frozenset[str]] = set()
+KNOWN_FOLDER_CYCLES: set[frozenset[str]] = set()
+#: (importer, module, name) of private names imported across modules that are tolerated: none.
 KNOWN_PRIVATE_IMPORTS: set[tuple[str, str, str]] = set()
 
 

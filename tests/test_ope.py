@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModule
 
 from opere_rl.errors import OpereError
 from opere_rl.ope import OPEResult, estimate
-from opere_rl.ope.episodes import discounted_returns, episode_lengths, episode_mask, pad_episodes
+from opere_rl.data.episodes import discounted_returns, episode_lengths, episode_mask, pad_episodes
 from opere_rl.ope.importance import cumulative_ratios, pdis_returns, wpdis
 
 

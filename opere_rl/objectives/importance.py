@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
 from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, REWARD, STATE_VALUE, TARGET_ACTION_PROBS
-from opere_rl.ope.episodes import episode_lengths, episode_mask, episode_of_step, pad_episodes, step_in_episode
+from opere_rl.data.episodes import episode_lengths, episode_mask, episode_of_step, pad_episodes, step_in_episode
 from opere_rl.objectives.keys import nested_key
 from opere_rl.objectives.value import LossFunction, Reduction, ValueLossBase
 

@@ -1,11 +1,12 @@
 """Policy-value estimators: importance sampling, doubly robust, FQE and DICE (tabular or neural), with bootstrap intervals; off-policy selection.
 
 :func:`estimate` is the entry point; :mod:`~opere_rl.ope.importance`,
-:mod:`~opere_rl.ope.tabular`, :mod:`~opere_rl.ope.episodes` and
+:mod:`~opere_rl.ope.tabular`, :mod:`~opere_rl.data.episodes` and
 :mod:`~opere_rl.ope.bootstrap` hold the maths as pure functions on tensors.
 """
 
-from opere_rl.ope.estimate import METHODS, OPEKeys, OPEResult, estimate, log_importance_ratios, target_action_probs
+from opere_rl.ope.estimate import METHODS, OPEResult, estimate, log_importance_ratios, target_action_probs
+from opere_rl.ope.keys import OPEKeys
 from opere_rl.ope.neural import NeuralTraining
 from opere_rl.ope.select import Metric, Selection, plot_selection, select, selection_metrics
 

@@ -17,7 +17,7 @@ is V = L^π ρ, with L^π the expected discounted episode length under π
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch
@@ -26,11 +26,11 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from opere_rl.errors import OpereError
-from opere_rl.keys import ACTION, ACTION_LOG_PROB, DONE, EPISODE, NEXT, OBSERVATION, REWARD, TARGET_ACTION_PROBS, TERMINATED, TRUNCATED
 from opere_rl.ope import importance, tabular as tab
 from opere_rl.ope.bootstrap import bootstrap_estimates, bootstrap_weights, percentile_interval, standard_error
 from opere_rl.ope.collected import contiguous_episodes
-from opere_rl.ope.episodes import discounted_returns, episode_mask, episode_of_step, first_steps, pad_episodes
+from opere_rl.data.episodes import discounted_returns, episode_mask, episode_of_step, first_steps, pad_episodes
+from opere_rl.ope.keys import OPEKeys
 from opere_rl.ope.neural import NeuralTraining, dice_estimator, fit_fqe, training_data
 
 OLD_LOG_PROB = "sample_log_prob"
@@ -60,55 +60,6 @@ class OPEResult:
     ci_high: float
     n_episodes: int
     resamples: tuple[float, ...] = field(default=(), repr=False, compare=False)
-
-
-@dataclass(frozen=True)
-class OPEKeys:
-    """The keys ``estimate`` reads, named as the losses' ``_AcceptedKeys`` name them (defaults: :mod:`opere_rl.keys`).
-
-    ``reward``, ``done``, ``terminated`` and ``truncated`` are read under
-    ``next`` (which also holds the next observation), as TorchRL's losses read
-    them; :meth:`set_keys` renames keys the way ``LossModule.set_keys`` does.
-
-    >>> OPEKeys().set_keys(reward="gain", action_log_prob="sample_log_prob").next_reward
-    ('next', 'gain')
-    """
-
-    observation: NestedKey = OBSERVATION
-    action: NestedKey = ACTION
-    action_log_prob: NestedKey = ACTION_LOG_PROB
-    action_probs: NestedKey = TARGET_ACTION_PROBS
-    episode: NestedKey = EPISODE
-    reward: NestedKey = REWARD
-    done: NestedKey = DONE
-    terminated: NestedKey = TERMINATED
-    truncated: NestedKey = TRUNCATED
-    next: NestedKey = NEXT
-
-    def set_keys(self, **kwargs: NestedKey) -> OPEKeys:
-        """A copy with the named keys changed; ValueError on a name that is not a key."""
-        unknown = sorted(set(kwargs) - {f.name for f in fields(self)})
-        if unknown:
-            raise ValueError(f"{unknown} are not keys of OPEKeys; known: {[f.name for f in fields(self)]}")
-        return replace(self, **kwargs)
-
-    @property
-    def next_reward(self) -> NestedKey:
-        return _under(self.next, self.reward)
-
-    @property
-    def next_terminated(self) -> NestedKey:
-        return _under(self.next, self.terminated)
-
-    @property
-    def end_flags(self) -> tuple[NestedKey, ...]:
-        """The flags under ``next`` that end an episode."""
-        return (self.done, self.terminated, self.truncated)
-
-
-def _under(prefix: NestedKey, key: NestedKey) -> NestedKey:
-    prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
-    return (*prefix, key) if isinstance(key, str) else (*prefix, *key)
 
 
 def estimate(

@@ -1,6 +1,6 @@
 """Importance-sampling estimators as pure functions on padded episodes.
 
-Inputs are zero-padded [E, T] tensors (see :mod:`opere_rl.ope.episodes`):
+Inputs are zero-padded [E, T] tensors (see :mod:`opere_rl.data.episodes`):
 ``reward`` r_t, ``log_ratio`` log π(a_t|s_t) − log μ(a_t|s_t) (target over
 behaviour), ``mask`` (real steps), and for the doubly robust estimators the
 model's ``q`` = Q̂(s_t, a_t) and ``v`` = Σ_a π(a|s_t) Q̂(s_t, a). Padded steps
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-from opere_rl.ope.episodes import discounted_returns, discounts
+from opere_rl.data.episodes import discounted_returns, discounts
 
 
 def cumulative_ratios(log_ratio: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -23,10 +22,8 @@ from torch import nn
 from opere_rl.keys import ACTION, CANDIDATE_MASK, NEXT, STEP, TARGET_ACTION_PROBS
 from opere_rl.objectives.dice import DICE_VARIANTS, DICELoss
 from opere_rl.objectives.fqe import FQELoss
-from opere_rl.ope.episodes import episode_of_step, step_in_episode
-
-if TYPE_CHECKING:
-    from opere_rl.ope.estimate import OPEKeys
+from opere_rl.data.episodes import episode_of_step, step_in_episode
+from opere_rl.ope.keys import OPEKeys
 
 
 @dataclass(frozen=True)
