@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -137,7 +140,7 @@ def test_an_episode_read_back_from_mcap_equals_the_env_trajectory(env, tmp_path)
 
 
 def test_registered_with_gymnasium_and_runs_under_torchrl_collector():
-    import opere_rl  # noqa: F401  (registers the environment)
+    import opere_rl.envs  # noqa: F401  (registers the environment)
     from torchrl.collectors import Collector
     from torchrl.envs import GymWrapper
 
@@ -205,3 +208,16 @@ def test_the_planner_widens_its_search_only_where_a_wider_box_can_help():
     in_wall = np.array([2.0, 4.0])  # a goal no box reaches: inside the dividing wall
     _, reaches, widen = env._plan(start, in_wall)
     assert not reaches and not widen
+
+
+def test_importing_the_package_or_its_keys_does_not_import_gymnasium():
+    """Registration is the envs package's job: ``import opere_rl.keys`` (or ``opere_rl``) loads no gymnasium;
+    ``import opere_rl.envs`` registers, and gymnasium's ``module:id`` form finds it from a fresh process."""
+    code = (
+        "import sys; import opere_rl, opere_rl.keys; assert 'gymnasium' not in sys.modules, 'gymnasium imported'; "
+        "import gymnasium as gym; assert 'opere_rl/Exploration-v0' not in gym.registry; "
+        "env = gym.make('opere_rl.envs:opere_rl/Exploration-v0', world='corridor', max_steps=2); print(type(env.unwrapped).__name__)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "ExplorationEnv"

@@ -1,4 +1,4 @@
-"""Registers ``opere_rl/Exploration-v0`` with gymnasium (done on ``import opere_rl``)."""
+"""Registers ``opere_rl/Exploration-v0`` with gymnasium (done on ``import opere_rl.envs``)."""
 
 from __future__ import annotations
 
