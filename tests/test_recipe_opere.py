@@ -1,6 +1,6 @@
 """recipes/opere_mc_td.py end to end on a tiny config: the results.json shape, tables and intervals
-recomputed from the saved predictions, world splits, resume at the first unfinished stage, same
-seed → same results, bad input."""
+recomputed from the saved predictions, world splits, resume at the first unfinished stage, bad
+input, torchrun (same seed → same results: tests/test_kill_resume.py)."""
 
 from __future__ import annotations
 
@@ -152,7 +152,9 @@ def test_tables_recomputed_from_the_saved_predictions(first_run: Path) -> None:
         assert claim["verdict"] == expected
 
 
-def test_resume_reruns_only_unfinished_stages_and_same_seed_same_results(first_run: Path, tmp_path: Path) -> None:
+def test_resume_reruns_only_unfinished_stages_to_the_same_results(first_run: Path) -> None:
+    """An interrupted closed-loop stage is recomputed, every finished stage kept, the results unchanged. (That a
+    fresh run with the same seed gives the same results is test_kill_resume's uninterrupted-against-resumed check.)"""
     run = first_run / "runs" / "cave" / "seed_1"
     kept = {path: path.stat().st_mtime_ns for path in (run / "predictions.pt", run / "checkpoints" / "ours.pt", run / "decisions.pt", run / "tuning.json")}
     before = json.loads((first_run / "results.json").read_text())
@@ -163,12 +165,8 @@ def test_resume_reruns_only_unfinished_stages_and_same_seed_same_results(first_r
     assert all(path.stat().st_mtime_ns == mtime for path, mtime in kept.items())
     assert (run / "closed_loop.json").is_file()
     resumed = json.loads((first_run / "results.json").read_text())
-    fresh = run_recipe(tmp_path / "again")
-    assert fresh.returncode == 0, fresh.stderr[-3000:]
-    again = json.loads((tmp_path / "again" / "results.json").read_text())
-    for other in (resumed, again):
-        for table in ("table1", "table2", "table3", "table4", "table1_kth", "table3_kth", "claims", "tuning"):
-            assert other[table] == before[table], table
+    for table in ("table1", "table2", "table3", "table4", "table1_kth", "table3_kth", "claims", "tuning", "drift"):
+        assert resumed[table] == before[table], table
 
 
 def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
