@@ -510,7 +510,7 @@ def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, strid
     def score(observation: dict, lookahead: dict | None) -> np.ndarray:
         candidates = torch.from_numpy(observation[keys.CANDIDATES])
         k = candidates.shape[0]
-        travel = torch.ceil(candidates[:, keys.CANDIDATE_FEATURES.index("distance")] / stride_m).to(torch.int64)
+        travel = travel_steps(observation[keys.CANDIDATES], stride_m).to(torch.int64)
         data = TensorDict({
             keys.STEP: int(observation[keys.STEP]) + travel,
             keys.COVERAGE: torch.from_numpy(observation[keys.COVERAGE]).expand(k, -1),

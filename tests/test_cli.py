@@ -190,8 +190,12 @@ def test_simulate_in_two_processes_writes_the_same_logs_and_dataset_as_one(tmp_p
         ("simulate", "--processes", "0", "--out", "d"),
     ],
 )
-def test_bad_arguments_are_usage_errors_not_tracebacks(tmp_path, args):
-    result = run_cli(*args, cwd=tmp_path)
-    assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert "error: argument" in result.stderr.strip().splitlines()[-1]
+def test_bad_arguments_are_usage_errors_not_tracebacks(tmp_path, monkeypatch, capsys, args):
+    """In this process (argparse's usage error is the same code path the console script takes; the
+    subprocess tests above and below cover the interpreter around it)."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["-q", *args])
+    assert exit_info.value.code == 2
+    assert "error: argument" in capsys.readouterr().err.strip().splitlines()[-1]
     assert list(tmp_path.iterdir()) == []
