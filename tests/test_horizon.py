@@ -129,3 +129,16 @@ def test_the_guards_band_is_around_the_baseline_not_around_zero() -> None:
     scale = float(value.members[0].residual.output.scale)
     assert (band.low, band.high) == pytest.approx((0.0 - scale, 12.0 + scale))
     assert band.contains(torch.tensor([0.0, 12.0]))
+
+
+def test_the_scaling_variant_is_the_baseline_untrained_and_its_units_are_relative() -> None:
+    torch.manual_seed(0)
+    net = FiniteHorizonValueNet(HORIZON, hidden=16, combine="scale").eval()
+    tau = torch.arange(1, HORIZON + 1, dtype=torch.float32).repeat(2)
+    returns = torch.cat([2.0 * tau[:HORIZON] * 1.1, 2.0 * tau[HORIZON:] * 0.9])  # b(τ) = 2τ, G / b − 1 = ±0.1
+    net.fit_targets(tau, returns)
+    assert float(net.residual.output.scale) == pytest.approx(float(torch.tensor([0.1, -0.1]).repeat_interleave(HORIZON).std()), rel=1e-5)
+    value = net(images(2, 9), images(2, 10), torch.tensor([[3.0], [0.0]])).detach().squeeze(-1)
+    assert value.tolist() == pytest.approx([6.0, 0.0])
+    with pytest.raises(ValueError, match="combine"):
+        FiniteHorizonValueNet(HORIZON, combine="multiply")
