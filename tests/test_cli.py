@@ -78,14 +78,14 @@ def test_ingest_splits_at_gaps_and_reports_them(tmp_path):
         (lambda d: _write(d / "bad.clf", b"FLASER 3 1.0 2.0 0 0 0 0 0 0 1.0 host 0.0\n"), "bad.clf: line 1"),
     ],
 )
-def test_bad_input_prints_one_line_naming_the_file_and_leaves_nothing(tmp_path, make, message):
+def test_bad_input_prints_one_line_naming_the_file_and_leaves_nothing(tmp_path, capsys, make, message):
+    """In this process: ``main`` is what the console script runs (its exit status is ``main``'s return)."""
     log = make(tmp_path)
     out = tmp_path / "dataset"
-    result = run_cli("ingest", str(log), "--out", str(out))
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("opere-rl: error: ") and message in lines[0], result.stderr
-    assert "Traceback" not in result.stderr
+    assert main(["-q", "ingest", str(log), "--out", str(out)]) == 2
+    stderr = capsys.readouterr().err
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("opere-rl: error: ") and message in lines[0], stderr
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 

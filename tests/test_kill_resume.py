@@ -3,7 +3,7 @@ re-run, and get what an uninterrupted run gives; no half-written file is ever vi
 (RLIMIT_FSIZE) is one clear error, exit 2, nothing loadable left.
 
 The harness uses only the command lines and their outputs (the dataset folder; results.json), not the
-recipe's stages. Kills: ``OPERE_KILLS_RECIPE`` (default 5) and ``OPERE_KILLS_INGEST`` (default 5);
+recipe's stages. Kills: ``OPERE_KILLS_RECIPE`` (default 5) and ``OPERE_KILLS_INGEST`` (default 3; CI's time budget);
 ``OPERE_KILL_SEED`` picks the moments (default: a fixed seed, printed in failure messages).
 """
 
@@ -31,7 +31,7 @@ RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 #: The recipe tests' tiny config (they keep it in step with the recipe), on one environment and one seed.
 TINY = [o for o in RECIPE_TINY if not o.startswith(("envs=", "num_seeds=", "workers="))] + ["envs=[corridor]", "num_seeds=1", "workers=1"]
 KILLS_RECIPE = int(os.environ.get("OPERE_KILLS_RECIPE", "5"))
-KILLS_INGEST = int(os.environ.get("OPERE_KILLS_INGEST", "5"))
+KILLS_INGEST = int(os.environ.get("OPERE_KILLS_INGEST", "3"))
 SEED = int(os.environ.get("OPERE_KILL_SEED", "15"))
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
