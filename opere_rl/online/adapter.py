@@ -156,6 +156,7 @@ class OnlineTDAdapter:
         if fused and train_mode:
             raise ValueError("fused=True needs train_mode=False (BatchNorm in eval mode)")
         self.module = copy.deepcopy(value_module).train(train_mode)
+        self._device = module_device(self.module)  # where inputs go: found once, not on every step
         self._offline_state = {k: v.detach().clone() for k, v in value_module.state_dict().items()}
         self.loss = TD0ValueLoss(self.module, gamma=gamma)
         self.lr = lr
@@ -235,7 +236,7 @@ class OnlineTDAdapter:
         """The min-ensemble estimate ``[..., 1]`` of θ' for the states in ``tensordict`` (eval mode, no
         gradient), guarded as :meth:`step` is (θ' may be rolled back; values outside the band even under
         the offline weights are clamped into it)."""
-        tensordict = tensordict.to(module_device(self.module))
+        tensordict = tensordict.to(self._device)
         with torch_threads(self.threads) if self.threads else nullcontext():
             (value, _), good = self._guarded(lambda: self._predict(tensordict), checked=1)
         return value if good or self.band is None else self.band.clamp(value)
@@ -317,7 +318,7 @@ class OnlineTDAdapter:
         if transition.numel() != 1:
             raise ValueError(f"step takes one transition, got batch size {tuple(transition.batch_size)}")
         with torch_threads(self.threads) if self.threads else nullcontext():
-            return self._step(transition.reshape(1).to(module_device(self.module)))
+            return self._step(transition.reshape(1).to(self._device))
 
     def _step(self, transition: TensorDictBase) -> torch.Tensor:
         finite_s, finite_next = self._finite_inputs(transition)
