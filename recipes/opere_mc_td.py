@@ -35,6 +35,7 @@ from opere_rl import keys
 from opere_rl.data import load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
 from opere_rl.envs.simulate import simulate_dataset
+from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
@@ -151,8 +152,7 @@ class Run:
             module = build().to(self.device)
             path = self.dir / "checkpoints" / f"{name}.pt"
             if path.exists():
-                module.load_state_dict(U.load(path))  # a damaged or tampered checkpoint is an OpereError naming it
-                return module.eval()
+                return U.load_checkpoint(module, path).eval()  # a damaged or foreign checkpoint is an OpereError naming it
             torch.manual_seed(seed)
             fit(module)  # under torchrun every rank trains (DDP), rank 0 saves
             if RANK == 0:
@@ -194,7 +194,8 @@ class Run:
 
     def tuning(self, models, validation) -> dict:
         """The online setting (learning rate × trainable parameters × anchor, :func:`opere_mc_td_utils.online_settings`)
-        with the lowest NRMSE on the validation worlds' episodes, with each setting's NRMSE and mean shift (the
+        with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
+        ``online.min_gain``, :func:`opere_mc_td_utils.pick_online_setting`), with each setting's NRMSE and mean shift (the
         mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
         episodes, truth = U.split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
         offline = U.ensemble_predictions(models["Ours"], validation)["value"]
@@ -204,7 +205,7 @@ class Run:
                 value = U.online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
                 scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
         curves = self.validation_curves()
-        best = min(scores, key=scores.get)
+        best = U.pick_online_setting(scores, self.cfg.online.min_gain)
         return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
                 "validation_mean_shift_by_online_setting": shifts,
                 "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
@@ -267,7 +268,7 @@ class Run:
         return {
             "Frontier": U.frontier_scorer(self.target),
             "Nearest-frontier": U.nearest_scorer(),
-            "IS": U.value_scorer(models["IS"], stride),
+            "IS": value_scorer(models["IS"], stride),
             "FQE": U.q_scorer(models["FQE"]),
             "DICE": U.q_scorer(models["DICE"]),
             **{name: U.predictor_scorer(models[name], stride) for name in BASELINES},
@@ -282,7 +283,7 @@ class Run:
         with torch_threads(1):
             for method in PLANNERS:
                 adapter = self.adapter(models["Ours"], online) if method == "Ours" else None
-                scorer = U.value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
+                scorer = value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
                 hysteresis = None if method in ("Frontier", "Nearest-frontier") else margin  # those keep their goal themselves
                 out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
                                             desc=f"closed loop ({world}): {method}")

@@ -48,6 +48,7 @@ train:
   lr: 1.0e-3
 
 online:              # every lr × trainable × anchor is tried on the validation worlds; the lowest NRMSE is used
+  min_gain: 0.05     # ... but adaptation only where it beats none by this relative margin (fixed a priori, not tuned)
   lr: [0.0, 1.0e-4, 1.0e-3]  # Adam (0: no adaptation)
   trainable: [all, head]     # all parameters, or only the members' MLP heads (encoders frozen)
   anchor: [0.0]              # L2 pull back to the offline weights
@@ -55,7 +56,8 @@ online:              # every lr × trainable × anchor is tried on the validatio
 
 baselines:
   gamma: ${data.gamma}
-  is_clip: 5.0       # per-decision importance ratios clipped here
+  is_clip: 5.0       # each importance ratio ρ_t clipped here
+  is_weight_clip: 10.0  # each cumulative weight Π ρ clipped here (fixed a priori, not tuned)
   bc_epochs: 20      # behaviour cloning of π_B for IS (candidate features only: cheap)
   bc_lr: 1.0e-2
   fqe_tau: 0.01

@@ -13,8 +13,6 @@ import json
 import os
 import zlib
 from collections import OrderedDict
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,11 +26,14 @@ from opere_rl.data import gather_rows
 from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
+from opere_rl.envs.value_planning import (
+    Scorer, ValueGuidedPlanner, best_valid, travel_steps, value_scorer, with_mission_time,
+)
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
     DualEncoderValueNet, FiniteHorizonValueNet, MinEnsembleValue, candidate_score_module, eval_mode,
-    fit_time_baselines, set_output_scale, time_baseline_of,
+    fit_time_baselines, set_output_scale,
 )
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import LOGITS, write_action_log_prob
@@ -43,15 +44,6 @@ from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.training import OfflineTraining, module_device, train_offline
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
-
-
-@dataclass(frozen=True)
-class Scorer:
-    """A method's scores float [K] of the current state's candidates: ``score(observation, lookahead)``,
-    ``lookahead`` the states the candidates lead to (:func:`env_candidate_states`) where ``needs_lookahead``, else None."""
-
-    score: Callable[[dict, dict | None], np.ndarray]
-    needs_lookahead: bool
 
 
 # ---- bookkeeping ---------------------------------------------------------------------------
@@ -127,6 +119,29 @@ def load(path: Path) -> Any:
     except Exception as error:  # whatever a damaged or foreign file makes the reader raise, it is bad input
         detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise OpereError(f"not a readable stage output ({type(error).__name__}: {detail[:200]}); delete it to recompute the stage", path) from error
+
+
+def load_checkpoint(module: torch.nn.Module, path: Path) -> torch.nn.Module:
+    """``module`` with the weights of the checkpoint at ``path`` (:func:`load`).
+
+    Raises:
+        OpereError: the file is unreadable, or holds the weights of another model (a folder written by
+            another config or version of the recipe), naming it.
+    """
+    state = load(path)
+    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    found = {k: tuple(v.shape) for k, v in state.items()} if isinstance(state, dict) else {}
+    if found != expected:  # checked before loading: load_state_dict would copy the matching part first
+        missing, unexpected = sorted(expected.keys() - found.keys()), sorted(found.keys() - expected.keys())
+        reshaped = sorted(k for k in expected.keys() & found.keys() if expected[k] != found[k])
+        detail = "; ".join(f"{what}: {', '.join(names[:2])}{', ...' if len(names) > 2 else ''} ({len(names)})"
+                           for what, names in (("missing", missing), ("unexpected", unexpected), ("other shapes", reshaped)) if names)
+        raise OpereError(
+            f"a checkpoint of another model ({detail or 'not a state dict'}); it was written by another config or "
+            "version of the recipe: use a new output_dir or delete it to retrain", path,
+        )
+    module.load_state_dict(state)
+    return module
 
 
 def _encode(obj: Any, where: str) -> Any:
@@ -258,6 +273,18 @@ def online_settings(online_cfg) -> dict[str, dict]:
     return settings
 
 
+def pick_online_setting(scores: dict[str, float], min_gain: float) -> str:
+    """The name of the online setting to use, from validation NRMSE ``scores`` by name: the lowest, but
+    adaptation ("none" is lr 0) only where it beats no adaptation by the relative margin ``min_gain``
+    (one validation world's NRMSE moves by a few percent between settings that do the same)."""
+    if not 0 <= min_gain < 1:
+        raise ValueError(f"online.min_gain must be in [0, 1), got {min_gain}")
+    best = min(scores, key=scores.get)
+    if "none" in scores and scores[best] > scores["none"] * (1 - min_gain):
+        return "none"
+    return best
+
+
 def budget(train_cfg) -> OfflineTraining:
     return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr)
 
@@ -349,7 +376,7 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
     )
     cloned = data.copy()
     write_action_log_prob(behaviour, cloned)
-    targets = ISValueLoss(value, gamma=cfg.gamma, clip=cfg.is_clip).targets(cloned)
+    targets = ISValueLoss(value, gamma=cfg.gamma, clip=cfg.is_clip, weight_clip=cfg.is_weight_clip).targets(cloned)
     cloned.set("is_return", targets)
     set_output_scale(value, *target_scale(targets))
     loss = MCValueLoss(value)
@@ -406,7 +433,7 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
 
     Returns ``value`` [N], ``members`` [N, E] and ``picks``: at each decision point
     (:func:`decision_points`), the candidate θ' picks then (adapted on the episode's
-    transitions before that step, never after; :func:`value_scorer` with ``stride_m``).
+    transitions before that step, never after; :func:`~opere_rl.envs.value_planning.value_scorer` with ``stride_m``).
     """
     wanted = {(p["episode"], p["step"]): i for i, p in enumerate(points)}
     values, members, picks = [], [], [None] * len(points)
@@ -446,38 +473,6 @@ def split_by_episode(data: TensorDictBase) -> list[TensorDictBase]:
 
 
 # ---- decisions: candidate scores ---------------------------------------------------------------
-def travel_steps(candidates: np.ndarray, stride_m: float) -> torch.Tensor:
-    """float32 [K]: the decision steps to reach each candidate, ``ceil(distance / stride_m)``."""
-    distance = torch.from_numpy(np.asarray(candidates))[:, keys.CANDIDATE_FEATURES.index("distance")]
-    return torch.ceil(distance / stride_m).to(torch.float32)
-
-
-def value_scorer(value: MinEnsembleValue, stride_m: float) -> Scorer:
-    """Scores of the states ŝ_k the candidates lead to (built from the known map).
-
-    For a value reading ``time_left`` (the observation must carry it: τ), the score is
-    V(ŝ_k, τ_k) + b(τ) − b(τ_k): the value on arrival, τ_k = τ − :func:`travel_steps`, plus the
-    return the time baseline b expects on the way there. Otherwise V(ŝ_k).
-    """
-    baseline = time_baseline_of(value) if keys.TIME_LEFT in value.in_keys else None
-
-    def score(observation: dict, lookahead: dict) -> np.ndarray:
-        batch = TensorDict({k: torch.from_numpy(lookahead[k]) for k in IMAGE_KEYS}, batch_size=[len(lookahead[keys.MAP_IMAGE])])
-        with torch.inference_mode(), eval_mode(value):
-            if keys.TIME_LEFT not in value.in_keys:
-                return value(batch.to(module_device(value))).get(keys.STATE_VALUE)[:, 0].cpu().numpy()
-            now = torch.as_tensor(np.asarray(observation[keys.TIME_LEFT], dtype=np.float32).reshape(1))
-            arrival = (now - travel_steps(observation[keys.CANDIDATES], stride_m)).clamp(min=0)[:, None]
-            batch.set(keys.TIME_LEFT, arrival)
-            device = module_device(value)
-            scores = value(batch.to(device)).get(keys.STATE_VALUE)
-            if baseline is not None:
-                scores = scores + baseline(now[:, None].to(device)) - baseline(arrival.to(device))
-            return scores[:, 0].cpu().numpy()
-
-    return Scorer(score, needs_lookahead=True)
-
-
 def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
     """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s."""
     network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
@@ -520,25 +515,6 @@ def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, strid
         return predictor.predict(data).numpy()
 
     return Scorer(score, needs_lookahead=False)
-
-
-def best_valid(scores: np.ndarray, mask: np.ndarray) -> int:
-    """The valid candidate with the highest score (the first among ties)."""
-    return int(np.argmax(np.where(mask, scores, -np.inf)))
-
-
-CURRENT_GOAL = keys.CANDIDATE_FEATURES.index("current_goal")
-
-
-def keep_or_switch(scores: np.ndarray, observation: dict, margin: float) -> int:
-    """Hysteresis: the candidate that continues the current goal (feature ``current_goal``) unless the best
-    valid one beats its score by more than ``margin``; the best valid one where no goal is being pursued."""
-    mask = observation[keys.CANDIDATE_MASK]
-    best = best_valid(scores, mask)
-    current = np.flatnonzero(mask & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
-    if current.size and scores[best] - scores[current[0]] <= margin:
-        return int(current[0])
-    return best
 
 
 # ---- decision points and regret ------------------------------------------------------------------
@@ -609,16 +585,11 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
     return td
 
 
-def with_mission_time(observation: dict, time_left: int) -> dict:
-    """``observation`` with ``time_left`` (float32 [1], decision steps left in the mission) added."""
-    return {**observation, keys.TIME_LEFT: np.array([time_left], dtype=np.float32)}
-
-
 def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
                 hysteresis: float | None = None, desc: str = "") -> dict[str, Any]:
     """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
     (with ``hysteresis``, it keeps its current goal unless another scores that much higher:
-    :func:`keep_or_switch`). Observations carry the mission's ``time_left``.
+    :class:`~opere_rl.envs.value_planning.ValueGuidedPlanner`). Observations carry the mission's ``time_left``.
 
     With ``adapter``, its module adapts online on every real transition (TD(0)) and
     is the one that scores. Returns the camera and LiDAR coverage fractions after each step
@@ -633,10 +604,9 @@ def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: Onli
     path = [observation[keys.POSE][:2].copy()]
     if adapter is not None:
         adapter.reset()
+    planner = ValueGuidedPlanner(scorer, hysteresis)
     for t in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
-        lookahead = env_candidate_states(env, observation) if scorer.needs_lookahead else None
-        scores = scorer.score(observation, lookahead)
-        action = best_valid(scores, observation[keys.CANDIDATE_MASK]) if hysteresis is None else keep_or_switch(scores, observation, hysteresis)
+        action = planner(env, observation)
         next_observation, reward, terminated, truncated, info = env.step(action)
         next_observation = with_mission_time(next_observation, env.max_steps - t - 1)
         coverage["camera"].append(info["camera_coverage"])

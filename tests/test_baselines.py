@@ -205,6 +205,15 @@ def test_is_targets_by_hand() -> None:
     got = ISValueLoss(net, gamma=g, per_decision=False).targets(td).squeeze(-1)
     torch.testing.assert_close(got, torch.tensor(trajectory))
 
+    # the cumulative weight capped at 2 (by hand): 1.6·1.4 = 2.24 and 1.6·1.4·1.0 are capped, 0.2·1.6 is not
+    capped = [1.6 * 1 + g * 2 * 2 + g * g * 2 * 3, 1.4 * 2 + g * 1.4 * 3, 3.0, 0.2 * 4 + g * 0.32 * 5, 1.6 * 5]
+    torch.testing.assert_close(ISValueLoss(net, gamma=g, weight_clip=2.0).targets(td).squeeze(-1), torch.tensor(capped))
+    capped_trajectory = [2 * (1 + g * 2 + g * g * 3), 1.4 * (2 + g * 3), 3.0, 0.32 * (4 + g * 5), 1.6 * 5]
+    got = ISValueLoss(net, gamma=g, weight_clip=2.0, per_decision=False).targets(td).squeeze(-1)
+    torch.testing.assert_close(got, torch.tensor(capped_trajectory))
+    # a cap no weight reaches changes nothing
+    torch.testing.assert_close(ISValueLoss(net, gamma=g, weight_clip=100.0).targets(td), loss.targets(td))
+
     out = loss(td)
     members = torch.stack([m(td["observation"]) for m in net.members], -2)
     expected_loss = (members - torch.tensor(per_decision)[:, None, None]).square().mean()

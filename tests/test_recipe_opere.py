@@ -106,6 +106,8 @@ def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Pa
             scores = tuned["validation_nrmse_by_online_setting"]
             assert set(scores) == {"none", "lr 0.0001, all", "lr 0.0001, head"} == set(tuned["validation_mean_shift_by_online_setting"])
             best = min(scores, key=scores.get)
+            if scores[best] > 0.95 * scores["none"]:  # online.min_gain 0.05: adaptation must beat none by 5 %
+                best = "none"
             assert tuned["online"] == {"lr": 0.0 if best == "none" else 1e-4, "trainable": "head" if best.endswith("head") else "all", "anchor": 0.0}
             curves = json.loads((first_run / "runs" / env / f"seed_{seed}" / "checkpoints" / "validation_curves.json").read_text())
             assert all(len(curve) == 2 for curve in curves.values())  # before training (the time baseline alone) and after epoch 1

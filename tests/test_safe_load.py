@@ -68,8 +68,18 @@ def test_a_state_dict_round_trips_and_loads_into_the_module(tmp_path: Path) -> N
     assert type(state) is OrderedDict and state._metadata == module.state_dict()._metadata
     torch.manual_seed(1)
     other = MinEnsembleValue(lambda: DualEncoderValueNet(hidden=8), num_members=2)
-    other.load_state_dict(state)
+    U.load_checkpoint(other, tmp_path / "ours.pt")
     assert all(torch.equal(a, b) for a, b in zip(other.state_dict().values(), module.state_dict().values()))
+
+
+def test_a_checkpoint_of_another_model_is_an_error_naming_the_file(tmp_path: Path) -> None:
+    """A folder written by another config (hidden 8, one member) resumed with this one (hidden 16, two)."""
+    U.save_atomic(MinEnsembleValue(lambda: DualEncoderValueNet(hidden=8), num_members=1).state_dict(), tmp_path / "ours.pt")
+    module = MinEnsembleValue(lambda: DualEncoderValueNet(hidden=16), num_members=2)
+    before = {k: v.clone() for k, v in module.state_dict().items()}
+    with pytest.raises(OpereError, match="ours.pt: a checkpoint of another model .*new output_dir"):
+        U.load_checkpoint(module, tmp_path / "ours.pt")
+    assert all(torch.equal(before[k], v) for k, v in module.state_dict().items())
 
 
 @pytest.mark.parametrize("bad", [TensorDict({"a": torch.zeros(2)}, batch_size=[2]), {"m": torch.nn.Linear(2, 2)},

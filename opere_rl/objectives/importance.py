@@ -8,7 +8,10 @@ return from step t is
 an unbiased estimate of V^π(s_t) under data from π_B (Precup, Sutton, Singh
 2000); the trajectory-wise return is G_t = (Π_{k ≥ t} ρ_k) Σ_{k ≥ t} γ^{k−t} r_k.
 Clipping each ρ_t at ``clip`` (truncated IS) lowers the variance at the price
-of a bias toward π_B's value.
+of a bias toward π_B's value. Over long episodes the product of ratios still
+grows geometrically (ratios ≤ 5 over 100 steps allow 5¹⁰⁰); ``weight_clip``
+caps the cumulative weight itself, min(c, Π_{j=t}^{k} ρ_j), the truncation of
+Ionides (2008) applied per decision.
 """
 
 from __future__ import annotations
@@ -27,7 +30,13 @@ from opere_rl.objectives.value import LossFunction, Reduction, ValueLossBase
 
 
 def importance_weighted_returns(
-    reward: torch.Tensor, ratio: torch.Tensor, episode: torch.Tensor, gamma: float, *, per_decision: bool = True
+    reward: torch.Tensor,
+    ratio: torch.Tensor,
+    episode: torch.Tensor,
+    gamma: float,
+    *,
+    per_decision: bool = True,
+    weight_clip: float | None = None,
 ) -> torch.Tensor:
     """``[N]``: the importance-weighted return G_t of every step (module docstring).
 
@@ -37,10 +46,16 @@ def importance_weighted_returns(
         episode: ``[N]`` episode ids; the steps of each episode contiguous and in time order.
         gamma: discount.
         per_decision: per-decision (default) or trajectory-wise weighting.
+        weight_clip: upper bound on each cumulative weight Π ρ (``None``: none).
     """
+    if weight_clip is not None and weight_clip <= 0:
+        raise ValueError(f"weight_clip must be positive, got {weight_clip}")
     lengths = episode_lengths(episode)
     reward, ratio = pad_episodes(reward, lengths), pad_episodes(ratio, lengths)  # zero padding ends the recursions
     mask = episode_mask(lengths)
+    if weight_clip is not None and per_decision:
+        returns = _clipped_per_decision_returns(reward, ratio, gamma, weight_clip)
+        return returns[episode_of_step(lengths), step_in_episode(lengths)]
     returns = torch.zeros_like(reward)
     weight = torch.ones_like(reward[:, 0])
     discounted = torch.zeros_like(reward[:, 0])
@@ -51,8 +66,31 @@ def importance_weighted_returns(
         else:
             weight = torch.where(mask[:, t], ratio[:, t] * weight, 1.0)
             discounted = reward[:, t] + gamma * discounted
-            returns[:, t] = weight * discounted
+            clipped = weight if weight_clip is None else weight.clamp(max=weight_clip)
+            returns[:, t] = clipped * discounted
     return returns[episode_of_step(lengths), step_in_episode(lengths)]
+
+
+def _clipped_per_decision_returns(reward: torch.Tensor, ratio: torch.Tensor, gamma: float, weight_clip: float) -> torch.Tensor:
+    """``[E, T]``: G_t = Σ_{k ≥ t} γ^{k−t} min(c, Π_{j=t}^{k} ρ_j) r_k over zero-padded episodes ``[E, T]``.
+
+    The cap does not factor through the backward recursion, so every weight
+    Π_{j=t}^{k} ρ_j is kept (in log space, where 5¹⁰⁰ does not overflow):
+    O(T²) time, O(E·T) memory.
+    """
+    episodes, steps = reward.shape
+    log_ratio = ratio.clamp(min=0).log()  # ρ = 0 gives −inf: every later weight is 0
+    log_weight = torch.full_like(reward, float("-inf"))  # column k: log Π_{j=t}^{k} ρ_j for k ≥ t
+    discount = torch.zeros_like(reward)  # column k: γ^{k−t} for k ≥ t
+    returns = torch.zeros_like(reward)
+    for t in reversed(range(steps)):
+        log_weight[:, t] = 0.0
+        log_weight[:, t:] += log_ratio[:, t : t + 1]
+        discount[:, t + 1 :] *= gamma
+        discount[:, t] = 1.0
+        weights = log_weight[:, t:].exp().clamp(max=weight_clip)
+        returns[:, t] = (discount[:, t:] * weights * reward[:, t:]).sum(dim=1)
+    return returns
 
 
 class ISValueLoss(ValueLossBase):
@@ -71,6 +109,7 @@ class ISValueLoss(ValueLossBase):
         value_network: writes ``state_value`` (and ``state_value_members``).
         gamma: discount.
         clip: upper bound on each ρ_t (``None``: no clipping).
+        weight_clip: upper bound on each cumulative weight Π ρ (``None``: no clipping).
         per_decision: per-decision (default) or trajectory-wise returns.
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
         reduction: over the batch, ``"mean"`` (default), ``"sum"`` or ``"none"``.
@@ -115,6 +154,7 @@ class ISValueLoss(ValueLossBase):
         *,
         gamma: float = 1.0,
         clip: float | None = None,
+        weight_clip: float | None = None,
         per_decision: bool = True,
         loss_function: LossFunction = "l2",
         reduction: Reduction | None = None,
@@ -122,6 +162,7 @@ class ISValueLoss(ValueLossBase):
         super().__init__(value_network, loss_function, reduction)
         self.gamma = gamma
         self.clip = clip
+        self.weight_clip = weight_clip
         self.per_decision = per_decision
 
     def _target_keys(self) -> list[NestedKey]:
@@ -141,7 +182,8 @@ class ISValueLoss(ValueLossBase):
         with torch.no_grad():
             reward = tensordict.get((NEXT, keys.reward)).reshape(tensordict.shape[0])
             returns = importance_weighted_returns(
-                reward, self.ratios(tensordict), tensordict.get(keys.episode), self.gamma, per_decision=self.per_decision
+                reward, self.ratios(tensordict), tensordict.get(keys.episode), self.gamma, per_decision=self.per_decision,
+                weight_clip=self.weight_clip,
             )
         return returns.unsqueeze(-1)
 
