@@ -156,26 +156,36 @@ def bootstrap_interval(
     statistic is None (undefined on a resample, e.g. R² on constant values)
     are left out of that resample's mean. None when no resample gives a value.
 
+    A resample of a group is a multiset of its units: ``statistic`` must not
+    depend on their order (it is evaluated once per distinct multiset, so a
+    group of two episodes costs three evaluations, not ``resamples``).
+
     Args:
         groups: per group (seed), its units; a unit is anything ``statistic`` takes a list of.
         statistic: units → a number (or None).
     """
-    rng = np.random.default_rng(seed)
     groups = [list(g) for g in groups if len(g)]
     if not groups:
         return None
-    estimates = []
-    for _ in range(resamples):
-        values = []
-        for g in rng.integers(len(groups), size=len(groups)):
-            units = groups[g]
-            value = statistic([units[i] for i in rng.integers(len(units), size=len(units))])
-            if value is not None and math.isfinite(value):
-                values.append(value)
-        if values:
-            estimates.append(float(np.mean(values)))
-    if not estimates:
+    rng = np.random.default_rng(seed)
+    count, sizes = len(groups), np.array([len(g) for g in groups])
+    picked = rng.integers(count, size=(resamples, count))  # [R, G]: the groups drawn by each resample
+    size = sizes[picked][..., None]  # [R, G, 1]
+    draws = np.floor(rng.random((resamples, count, int(sizes.max()))) * size).astype(np.int64)  # [R, G, W]
+    draws = np.where(np.arange(sizes.max()) < size, draws, sizes.max())  # past a group's size: padding, sorted last
+    multisets = np.concatenate([picked[..., None], np.sort(draws, axis=-1)], axis=-1).reshape(resamples * count, -1)
+    distinct, inverse = np.unique(multisets, axis=0, return_inverse=True)
+    values = np.full(len(distinct), np.nan)
+    for row, (g, *units) in enumerate(distinct.tolist()):
+        value = statistic([groups[g][i] for i in units if i < sizes[g]])
+        if value is not None and math.isfinite(value):
+            values[row] = value
+    per_draw = values[inverse.reshape(-1)].reshape(resamples, count)  # [R, G], nan where undefined
+    defined = ~np.isnan(per_draw)
+    if not defined.any():
         return None
+    rows = defined.any(axis=1)
+    estimates = np.nansum(per_draw[rows], axis=1) / defined[rows].sum(axis=1)
     tail = 100.0 * (1.0 - confidence) / 2.0
     low, high = np.percentile(estimates, [tail, 100.0 - tail])
     return [float(low), float(high)]

@@ -82,6 +82,28 @@ def test_bootstrap_interval_of_a_mean_matches_the_normal_approximation():
     assert (low + high) / 2 == pytest.approx(np.mean(units), abs=0.05)
 
 
+def test_bootstrap_interval_evaluates_each_distinct_resample_once_and_gives_the_plain_loops_interval():
+    """Three seeds of two or three episodes: the statistic runs once per distinct multiset of a group's
+    episodes (3, 3 and 10 of them at most), and the interval is the plain two-level loop's, draw for draw."""
+    rng = np.random.default_rng(4)
+    groups = [rng.normal(size=2).tolist(), rng.normal(size=2).tolist(), rng.normal(size=3).tolist()]
+    calls = []
+
+    def mean_of(units: list) -> float:
+        calls.append(1)
+        return float(np.mean(units))
+
+    got = bootstrap_interval(groups, mean_of, resamples=500, seed=7)
+    assert len(calls) <= 3 + 3 + 10
+    rng = np.random.default_rng(7)  # the draws it makes: groups [R, G], then uniforms [R, G, largest group]
+    picked, uniform = rng.integers(3, size=(500, 3)), rng.random((500, 3, 3))
+    estimates = []
+    for r in range(500):
+        drawn = [groups[g] for g in picked[r]]
+        estimates.append(np.mean([np.mean([u[int(x * len(u))] for x in uniform[r, s, : len(u)]]) for s, u in enumerate(drawn)]))
+    assert got == pytest.approx(np.percentile(estimates, [2.5, 97.5]).tolist(), abs=1e-12)
+
+
 def test_bootstrap_interval_leaves_out_undefined_statistics():
     assert bootstrap_interval([[1.0, 2.0]], lambda u: None) is None
     assert bootstrap_interval([], lambda u: 1.0) is None
