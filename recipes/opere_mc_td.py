@@ -188,12 +188,15 @@ class Run:
         return U.load(self.curves_path) if self.curves_path.exists() else {}
 
     def adapter(self, value, setting: dict) -> OnlineTDAdapter:
-        """The online TD(0) adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor"})."""
+        """The online adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor", "lmbda"}):
+        TD(0), or TD(λ) over the latest ``online.window`` transitions where λ > 0."""
+        lmbda = setting.get("lmbda", 0.0)  # folders written before TD(λ) was tried hold TD(0) settings
         return OnlineTDAdapter(value, lr=setting["lr"], gamma=self.cfg.data.gamma, updates_per_step=self.cfg.online.updates_per_step,
-                               trainable=setting["trainable"], anchor=setting["anchor"])
+                               trainable=setting["trainable"], anchor=setting["anchor"],
+                               window=self.cfg.online.window if lmbda > 0 else 1, lmbda=lmbda)
 
     def tuning(self, models, validation) -> dict:
-        """The online setting (learning rate × trainable parameters × anchor, :func:`opere_mc_td_utils.online_settings`)
+        """The online setting (learning rate × trainable parameters × anchor × λ, :func:`opere_mc_td_utils.online_settings`)
         with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
         ``online.min_gain``, :func:`opere_mc_td_utils.pick_online_setting`), with each setting's NRMSE and mean shift (the
         mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
@@ -341,6 +344,12 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"online.trainable must be a non-empty list of 'all' and/or 'head', got {cfg.online.trainable}", "online.trainable")
     if not OmegaConf.is_list(cfg.online.anchor) or not cfg.online.anchor or any(not isinstance(a, (int, float)) or a < 0 for a in cfg.online.anchor):
         raise OpereError(f"online.anchor must be a non-empty list of weights >= 0, got {cfg.online.anchor}", "online.anchor")
+    if not OmegaConf.is_list(cfg.online.lmbda) or not cfg.online.lmbda or any(not isinstance(x, (int, float)) or not 0 <= x <= 1 for x in cfg.online.lmbda):
+        raise OpereError(f"online.lmbda must be a non-empty list of values in [0, 1], got {cfg.online.lmbda}", "online.lmbda")
+    if not isinstance(cfg.online.window, int) or cfg.online.window < 2:
+        raise OpereError(f"online.window must be an integer >= 2 (the TD(λ) window), got {cfg.online.window}", "online.window")
+    if not 0 <= cfg.online.min_gain < 1:
+        raise OpereError(f"online.min_gain must be in [0, 1), got {cfg.online.min_gain}", "online.min_gain")
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)

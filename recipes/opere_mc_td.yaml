@@ -47,11 +47,13 @@ train:
   batch_size: 32
   lr: 1.0e-3
 
-online:              # every lr × trainable × anchor is tried on the validation worlds; the lowest NRMSE is used
+online:              # every lr × trainable × anchor × lmbda is tried on the validation worlds; the lowest NRMSE is used
   min_gain: 0.05     # ... but adaptation only where it beats none by this relative margin (fixed a priori, not tuned)
   lr: [0.0, 1.0e-4, 1.0e-3]  # Adam (0: no adaptation)
   trainable: [all, head]     # all parameters, or only the members' MLP heads (encoders frozen)
   anchor: [0.0]              # L2 pull back to the offline weights
+  lmbda: [0.0, 0.9]          # 0: TD(0) on each new transition; > 0: TD(λ) over the latest `window` transitions
+  window: 8
   updates_per_step: 1
 
 baselines:

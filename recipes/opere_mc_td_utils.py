@@ -263,13 +263,16 @@ def target_scale(targets: torch.Tensor) -> tuple[float, float]:
 
 def online_settings(online_cfg) -> dict[str, dict]:
     """The online adaptation settings to choose from on the validation worlds, by name: every learning rate
-    of ``online_cfg.lr`` × ``trainable`` × ``anchor``, lr 0 (no adaptation) once."""
+    of ``online_cfg.lr`` × ``trainable`` × ``anchor`` × ``lmbda`` (λ > 0: TD(λ) over the latest
+    ``online_cfg.window`` transitions), lr 0 (no adaptation) once."""
     settings = {}
     for lr in online_cfg.lr:
         for trainable in online_cfg.trainable if lr > 0 else ["all"]:
             for anchor in online_cfg.anchor if lr > 0 else [0.0]:
-                name = "none" if lr == 0 else f"lr {lr:g}, {trainable}" + (f", anchor {anchor:g}" if anchor else "")
-                settings[name] = {"lr": float(lr), "trainable": str(trainable), "anchor": float(anchor)}
+                for lmbda in online_cfg.lmbda if lr > 0 else [0.0]:
+                    name = "none" if lr == 0 else (f"lr {lr:g}, {trainable}" + (f", anchor {anchor:g}" if anchor else "")
+                                                   + (f", λ {lmbda:g}" if lmbda else ""))
+                    settings[name] = {"lr": float(lr), "trainable": str(trainable), "anchor": float(anchor), "lmbda": float(lmbda)}
     return settings
 
 

@@ -1,4 +1,4 @@
-"""MC and TD(0) value losses against hand computations."""
+"""MC, TD(0) and TD(λ) value losses against hand computations."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from torch import nn
 from torchrl.objectives.utils import ValueEstimators
 
 from opere_rl.modules import MinEnsembleValue
-from opere_rl.objectives import MCValueLoss, TD0ValueLoss
+from opere_rl.objectives import MCValueLoss, TD0ValueLoss, TDLambdaValueLoss
 
 OBS = ("observation",)
 B = 6
@@ -179,3 +179,53 @@ def test_loss_mask_is_honoured(make) -> None:
     masked["next", "reward"][~mask] = float("nan")
     masked["collector", "mask"] = mask
     torch.testing.assert_close(make(net)(masked)["loss_value"], kept)
+
+
+def identity_value() -> MinEnsembleValue:
+    """Two members with V(x) = x for a scalar observation x (the next values are the next observations)."""
+    value = MinEnsembleValue(nn.Linear(1, 1), num_members=2, in_keys=OBS, seed=0)
+    with torch.no_grad():
+        for member in value.members:
+            member.weight.fill_(1.0)
+            member.bias.zero_()
+    return value
+
+
+def stretch(done: list[bool], terminated: list[bool]) -> TensorDict:
+    """Three consecutive steps: rewards 1, 2, 3; next observations (= next values) 10, 20, 30."""
+    flag = lambda xs: torch.tensor(xs).unsqueeze(-1)  # noqa: E731
+    return TensorDict(
+        observation=torch.zeros(3, 1),
+        next=TensorDict(observation=torch.tensor([[10.0], [20.0], [30.0]]), reward=torch.tensor([[1.0], [2.0], [3.0]]),
+                        done=flag(done), terminated=flag(terminated), batch_size=[3]),
+        batch_size=[3],
+    )
+
+
+@pytest.mark.parametrize(
+    "done, terminated, expected",
+    [
+        # G2 = 3 + .5·30 = 18; G1 = 2 + .5(.5·20 + .5·18) = 11.5; G0 = 1 + .5(.5·10 + .5·11.5) = 6.375
+        ([False, False, False], [False, False, False], [6.375, 11.5, 18.0]),
+        # truncated after step 1: G1 = 2 + .5·20 = 12 (no λ-chain across the end); G0 = 1 + .5(5 + 6) = 6.5
+        ([False, True, False], [False, False, False], [6.5, 12.0, 18.0]),
+        # terminated after step 1: G1 = 2; G0 = 1 + .5(5 + .5·2) = 4
+        ([False, True, False], [False, True, False], [4.0, 2.0, 18.0]),
+    ],
+)
+def test_td_lambda_targets_by_hand(done, terminated, expected) -> None:
+    targets = TDLambdaValueLoss(identity_value(), gamma=0.5, lmbda=0.5).targets(stretch(done, terminated))
+    assert targets.shape == (3, 2, 1)
+    torch.testing.assert_close(targets[:, :, 0], torch.tensor(expected).unsqueeze(-1).expand(3, 2))
+
+
+def test_td_lambda_at_zero_is_td0_and_the_loss_regresses_every_step() -> None:
+    value, data = ensemble(), batch()
+    torch.testing.assert_close(TDLambdaValueLoss(value, gamma=0.9, lmbda=0.0).targets(data), TD0ValueLoss(value, gamma=0.9).targets(data))
+    loss = TDLambdaValueLoss(value, gamma=0.9, lmbda=0.7)
+    assert loss.value_type == ValueEstimators.TDLambda and loss.value_estimator.lmbda == 0.7
+    out = loss(data)
+    members = torch.stack([m(data["observation"]) for m in value.members], -2)
+    torch.testing.assert_close(out["loss_value"], (members - loss.targets(data)).square().mean())
+    with pytest.raises(ValueError, match="lmbda"):
+        TDLambdaValueLoss(value, lmbda=1.5)

@@ -313,3 +313,49 @@ def test_anchor_pulls_the_adapted_weights_back_to_the_offline_ones() -> None:
         offline = ensemble()
         distances[anchor] = sum(float((p - q).pow(2).sum()) for p, q in zip(adapter.module.parameters(), offline.parameters()))
     assert distances[100.0] < 0.1 * distances[0.0]
+
+
+def chain(length: int) -> list[TensorDict]:
+    """One episode along a chain of one-hot states 0 → 1 → … → ``length``-1 → end (terminated), reward 1 only at the end."""
+    eye = torch.eye(length)
+    return [transition(eye[i], eye[min(i + 1, length - 1)], 1.0 if i == length - 1 else 0.0, i == length - 1) for i in range(length)]
+
+
+def tabular(length: int) -> MinEnsembleValue:
+    """V ≡ 0 to start: a zero linear map of the one-hot state."""
+    value = MinEnsembleValue(nn.Linear(length, 1, bias=False), num_members=2, in_keys=("observation",), seed=0)
+    with torch.no_grad():
+        for member in value.members:
+            member.weight.zero_()
+    return value
+
+
+def test_windowed_td_lambda_carries_the_final_reward_back_in_one_pass_where_td0_does_not() -> None:
+    """From V ≡ 0, one pass of a 6-step chain with the reward at its end: TD(0) moves only the last state's value
+    (every earlier target is 0 + V(next) = 0, so their gradients are 0); TD(λ = 1) over a window of 6 regresses
+    every state of the window on the return 1 at the last step."""
+    first = torch.eye(6)[:1]
+    values = {}
+    for name, kwargs in {"td0": {}, "lambda": {"window": 6, "lmbda": 1.0}}.items():
+        adapter = OnlineTDAdapter(tabular(6), lr=0.1, gamma=1.0, **kwargs)
+        adapter.run(chain(6), progress=False)
+        values[name] = float(adapter.predict(TensorDict(observation=first, batch_size=[1])))
+    assert values["td0"] == 0.0
+    assert values["lambda"] > 0.05
+
+
+def test_windowed_adapter_runs_the_default_ensemble_and_checks_its_arguments(default_offline: MinEnsembleValue) -> None:
+    adapter = OnlineTDAdapter(default_offline, lr=1e-3, window=4, lmbda=0.9)
+    assert not adapter.fused and adapter.window_loss is not None
+    before = snapshot(adapter.module)
+    predictions = adapter.run([camera_transition(i) for i in range(6)], progress=False)
+    assert predictions.shape == (6,) and torch.isfinite(predictions).all() and adapter.skipped == 0
+    assert not all(torch.equal(a, b) for a, b in zip(adapter.module.state_dict().values(), before))
+    adapter.reset()
+    assert_same(adapter.module, before)
+    with pytest.raises(ValueError, match="window"):
+        OnlineTDAdapter(default_offline, window=0)
+    with pytest.raises(ValueError, match="lmbda needs window"):
+        OnlineTDAdapter(default_offline, lmbda=0.5)
+    with pytest.raises(ValueError, match="fused=True needs window=1"):
+        OnlineTDAdapter(default_offline, window=2, fused=True)

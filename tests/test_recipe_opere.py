@@ -104,11 +104,13 @@ def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Pa
             for split in seen:
                 seen[split] |= set(worlds[split])
             scores = tuned["validation_nrmse_by_online_setting"]
-            assert set(scores) == {"none", "lr 0.0001, all", "lr 0.0001, head"} == set(tuned["validation_mean_shift_by_online_setting"])
+            grid = {"none", *(f"lr 0.0001, {t}{lam}" for t in ("all", "head") for lam in ("", ", λ 0.9"))}
+            assert set(scores) == grid == set(tuned["validation_mean_shift_by_online_setting"])
             best = min(scores, key=scores.get)
             if scores[best] > 0.95 * scores["none"]:  # online.min_gain 0.05: adaptation must beat none by 5 %
                 best = "none"
-            assert tuned["online"] == {"lr": 0.0 if best == "none" else 1e-4, "trainable": "head" if best.endswith("head") else "all", "anchor": 0.0}
+            assert tuned["online"] == {"lr": 0.0 if best == "none" else 1e-4, "trainable": "head" if "head" in best else "all",
+                                       "anchor": 0.0, "lmbda": 0.9 if "λ" in best else 0.0}
             curves = json.loads((first_run / "runs" / env / f"seed_{seed}" / "checkpoints" / "validation_curves.json").read_text())
             assert all(len(curve) == 2 for curve in curves.values())  # before training (the time baseline alone) and after epoch 1
             assert tuned["epochs"] == {name: int(np.argmin(curve)) for name, curve in curves.items()}
@@ -176,6 +178,25 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert result.returncode == 2
     assert "opere_mc_td: error:" in result.stderr and "moon" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "bad" / "results.json").exists() and not (tmp_path / "bad" / "runs").exists()
+
+
+@pytest.mark.parametrize("override", [
+    "online.lmbda=[1.5]", "online.lmbda=[]", "online.window=1", "online.min_gain=1.0", "online.anchor=[-1.0]",
+    "online.trainable=[encoders]", "online.lr=[-0.1]",
+])
+def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
+    """check_config (what the recipe runs before anything else) on the recipe's YAML with one bad override."""
+    from omegaconf import OmegaConf
+
+    from opere_rl.errors import OpereError
+
+    sys.path.insert(0, str(RECIPE.parent))
+    import opere_mc_td
+
+    cfg = OmegaConf.merge(OmegaConf.load(RECIPE.with_suffix(".yaml")), OmegaConf.from_dotlist([override]))
+    key = override.split("=")[0]
+    with pytest.raises(OpereError, match=f"^{key}: {key} must"):
+        opere_mc_td.check_config(cfg)
 
 
 def test_runs_under_torchrun_with_two_ranks(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""State-value losses: Monte-Carlo regression and semi-gradient TD(0), per ensemble member.
+"""State-value losses: Monte-Carlo regression, semi-gradient TD(0) and TD(λ), per ensemble member.
 
 Both take a value network that writes ``state_value`` ``[..., 1]`` and, for an
 ensemble (:class:`~opere_rl.modules.MinEnsembleValue`),
@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, distance_loss
+from torchrl.objectives.value.functional import td_lambda_return_estimate
 
 from opere_rl.keys import DONE, MC_RETURN, NEXT, REWARD, STATE_VALUE, TERMINATED
 from opere_rl.modules.value import eval_mode
@@ -237,3 +238,89 @@ class TD0ValueLoss(ValueLossBase):
         members = self._values(tensordict)
         loss = self._regression(members, targets, tensordict)
         return TensorDict(loss_value=loss, td_error=(targets - members.detach()).abs().mean())
+
+
+
+class TDLambdaValueLoss(TD0ValueLoss):
+    """Semi-gradient TD(λ) over stretches of consecutive steps: member e regresses on its λ-return.
+
+    The batch's last dimension is time (TorchRL's layout, ``[*B, T]``): with
+    per-member next values V_e(s'_t) (no gradient, eval mode),
+
+        G^λ_t = r_t + γ (1 − terminated_t) [(1 − λ) V_e(s'_t) + λ G^λ_{t+1}],
+
+    cut at every ``done`` (a truncated end bootstraps from V_e(s'_t), a
+    terminated one from 0) and bootstrapped from V_e(s'_T) at the stretch's
+    last step: an online adapter's window of the latest transitions. λ = 0 is
+    TD(0) on every step, λ = 1 the n-step return to the stretch's end. Targets
+    come from TorchRL's :class:`~torchrl.objectives.value.TDLambdaEstimator`
+    with the members as a batch dimension before time. Reads and returns what
+    :class:`TD0ValueLoss` does.
+
+    Args:
+        value_network: writes ``state_value`` (and ``state_value_members``).
+        gamma: discount.
+        lmbda: λ in [0, 1].
+        loss_function, reduction: as :class:`TD0ValueLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from opere_rl.modules import MinEnsembleValue
+        >>> value = MinEnsembleValue(nn.Linear(3, 1), num_members=2, in_keys=["observation"], seed=0)
+        >>> flags = torch.zeros(4, 1, dtype=torch.bool)
+        >>> stretch = TensorDict(observation=torch.randn(4, 3), next=TensorDict(observation=torch.randn(4, 3),
+        ...     reward=torch.ones(4, 1), done=flags, terminated=flags, batch_size=[4]), batch_size=[4])
+        >>> TDLambdaValueLoss(value, gamma=0.9, lmbda=0.8).targets(stretch).shape
+        torch.Size([4, 2, 1])
+    """
+
+    default_value_estimator = ValueEstimators.TDLambda
+
+    def __init__(
+        self,
+        value_network: TensorDictModuleBase,
+        *,
+        gamma: float = 1.0,
+        lmbda: float = 0.9,
+        loss_function: LossFunction = "l2",
+        reduction: Reduction | None = None,
+    ):
+        if not 0.0 <= lmbda <= 1.0:
+            raise ValueError(f"lmbda must be in [0, 1], got {lmbda}")
+        self._lmbda, self._gamma = float(lmbda), float(gamma)
+        super().__init__(value_network, gamma=gamma, loss_function=loss_function, reduction=reduction)
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> TDLambdaValueLoss:
+        """Build the TD(λ) target estimator (``gamma`` and ``lmbda`` among ``hyperparams``); only TDLambda is supported."""
+        if value_type in (None, ValueEstimators.TD0):  # TD0ValueLoss.__init__ asks for its own kind
+            value_type = ValueEstimators.TDLambda
+        hyperparams.setdefault("gamma", self._gamma)
+        hyperparams.setdefault("lmbda", self._lmbda)
+        # TorchRL's vectorised kernel fails at λ = 0 (an empty filter); the recursion serves that case
+        hyperparams.setdefault("vectorized", hyperparams["lmbda"] > 0)
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        hp["value_network"] = None  # next values are computed here, per member
+        keys = {k: getattr(self.tensor_keys, k) for k in ("value", "reward", "done", "terminated")}
+        dispatch_value_estimator(self, value_type, supported={ValueEstimators.TDLambda}, tensor_keys=keys, **hp)
+        return self
+
+    def targets(self, tensordict: TensorDictBase, next_values: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-member λ-returns ``[*B, T, E, 1]`` of the steps of ``tensordict`` ``[*B, T]`` (no gradient)."""
+        if tensordict.ndim < 1:
+            raise ValueError("TD(λ) needs a time dimension: a batch [*B, T] of consecutive steps")
+        keys = self.tensor_keys
+        next_td = tensordict.get(NEXT)
+        if next_values is None:
+            with torch.no_grad(), eval_mode(self.value_network):
+                next_values = self._values(next_td)
+        next_values = next_values.detach().transpose(-2, -3)  # [*B, E, T, 1]: time last among the batch dims
+        *outer, members, steps, _ = next_values.shape
+        done = next_td.get(keys.done)
+        terminated = next_td.get(keys.terminated, default=done)
+        estimator_input = TensorDict(batch_size=[*outer, members, steps])
+        for key, value in {keys.reward: next_td.get(keys.reward), keys.done: done, keys.terminated: terminated}.items():
+            estimator_input.set(nested_key(NEXT, key), value.unsqueeze(-3).expand(*outer, members, *value.shape[-2:]))
+        with torch.no_grad():
+            return self.value_estimator.value_estimate(estimator_input, next_value=next_values).transpose(-2, -3)

@@ -1,8 +1,10 @@
-"""Online TD(0) adaptation of a copy of an offline value module while an episode streams in."""
+"""Online TD(0) (or TD(λ) over a window of the latest steps) adaptation of a copy of an offline value
+module while an episode streams in."""
 
 from __future__ import annotations
 
 import copy
+from collections import deque
 from collections.abc import Callable, Iterable
 from contextlib import nullcontext
 from typing import Any
@@ -15,7 +17,7 @@ from tqdm import tqdm
 
 from opere_rl.keys import NEXT
 from opere_rl.modules.value import eval_mode
-from opere_rl.objectives.value import TD0ValueLoss, member_values_of
+from opere_rl.objectives.value import TD0ValueLoss, TDLambdaValueLoss, member_values_of
 from opere_rl.online.guard import DEFAULT_BAND_STDS, ValueBand, WeightSnapshot
 from opere_rl.training import module_device, torch_threads
 
@@ -95,6 +97,14 @@ class OnlineTDAdapter:
             the encoders stay at their offline weights and get no gradient).
         anchor: weight of an L2 pull of the trained parameters back to their
             offline values, added to the TD(0) loss (0: none).
+        window: with ``window`` > 1, each update is semi-gradient TD(λ) over
+            the latest ``window`` transitions of the stream
+            (:class:`~opere_rl.objectives.TDLambdaValueLoss`: λ-returns cut at
+            episode ends, bootstrapped at the newest step), so a reward reaches
+            the values of the states before it without waiting for TD(0) to
+            carry it back step by step. 1 (default): TD(0) on the new transition.
+        lmbda: λ of the windowed update (needs ``window`` > 1; 0 there is TD(0)
+            on every transition of the window).
         threads: torch intra-op threads for :meth:`step` (the caller's setting
             is restored after each step); ``None`` leaves them alone. One thread
             is the fastest for one transition and the only robust choice on
@@ -148,7 +158,15 @@ class OnlineTDAdapter:
         threads: int | None = 1,
         trainable: str = "all",
         anchor: float = 0.0,
+        window: int = 1,
+        lmbda: float = 0.0,
     ):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        if lmbda and window == 1:
+            raise ValueError("lmbda needs window > 1 (TD(λ) over one transition is TD(0))")
+        if fused and window > 1:
+            raise ValueError("fused=True needs window=1 (the fused pass is for one transition)")
         if trainable not in ("all", "head"):
             raise ValueError(f"trainable must be 'all' or 'head', got {trainable!r}")
         if not anchor >= 0:
@@ -159,11 +177,14 @@ class OnlineTDAdapter:
         self._device = module_device(self.module)  # where inputs go: found once, not on every step
         self._offline_state = {k: v.detach().clone() for k, v in value_module.state_dict().items()}
         self.loss = TD0ValueLoss(self.module, gamma=gamma)
+        self.window_loss = TDLambdaValueLoss(self.module, gamma=gamma, lmbda=lmbda) if window > 1 else None
+        self.window, self.lmbda = int(window), float(lmbda)
+        self._recent: deque[TensorDictBase] = deque(maxlen=self.window)
         self.lr = lr
         self.updates_per_step = updates_per_step
         self.max_grad_norm = max_grad_norm
         self.optimizer_kwargs = dict(DEFAULT_ADAM_KWARGS if optimizer_kwargs is None else optimizer_kwargs)
-        fusable = not train_mode and self._loss_uses_module_parameters()
+        fusable = not train_mode and window == 1 and self._loss_uses_module_parameters()
         if fused and not fusable:
             raise ValueError("fused=True needs a value module whose parameters the TD(0) loss uses as they are")
         self.fused = fusable if fused is None else fused
@@ -194,6 +215,7 @@ class OnlineTDAdapter:
         self._restart(offline=True)
         self.skipped = 0
         self.rollbacks = 0
+        self._recent.clear()
         self.last_members: torch.Tensor | None = None
         self._last_good_prediction: torch.Tensor | None = None
         self._last_good_members: torch.Tensor | None = None
@@ -275,6 +297,8 @@ class OnlineTDAdapter:
             if members is None:
                 members, _ = self._pair_values(transition)
             loss = self._fused_loss(transition, members)
+        elif self.window_loss is not None:  # TD(λ) over the latest transitions, the new one last
+            loss = self.window_loss(torch.cat(list(self._recent)))["loss_value"]
         else:
             loss = self.loss(transition)["loss_value"]
         if self.anchor:
@@ -330,6 +354,7 @@ class OnlineTDAdapter:
             (prediction, members), good = self._guarded(lambda: self._predict(transition), checked=1)
             self.last_members = members.detach().reshape(-1)
             if good and finite_next:
+                self._recent.append(transition)
                 for _ in range(self.updates_per_step):
                     self._update(transition)
             else:
