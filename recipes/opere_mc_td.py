@@ -154,7 +154,7 @@ class Run:
             if path.exists():
                 return U.load_checkpoint(module, path).eval()  # a damaged or foreign checkpoint is an OpereError naming it
             torch.manual_seed(seed)
-            fit(module)  # under torchrun every rank trains (DDP), rank 0 saves
+            self.timed(f"training: {name}", lambda: fit(module))  # under torchrun every rank trains (DDP), rank 0 saves
             if RANK == 0:
                 U.save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
             return module.eval()
@@ -321,6 +321,7 @@ class Run:
                 "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", online)))
         if self.cfg.ground_truth == "rollouts":
             results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(sets["test"], episodes)))
+        results["seconds"] = {name: round(seconds, 1) for name, seconds in self.timings.items()}  # per stage (and model trained)
         print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
               + f"; {time.perf_counter() - started:.0f} s", flush=True)
         return results
@@ -406,6 +407,8 @@ def pipeline(cfg: DictConfig) -> None:
         return
     results = aggregate(raw, cfg)
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
+    # each run's seconds per stage and per model trained (only what this invocation computed: a resumed run loads the rest)
+    results["stages"] = {env: [{"seconds": run.get("seconds", {})} for run in runs] for env, runs in raw.items()}
     figures(raw, cfg, out / "figures")
     results["seconds"] = round(time.perf_counter() - started, 1)
     markdown = write_report(results, raw, out)

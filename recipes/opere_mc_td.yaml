@@ -53,7 +53,7 @@ online:              # every lr × trainable × anchor × lmbda is tried on the 
   trainable: [all, head]     # all parameters, or only the members' MLP heads (encoders frozen)
   anchor: [0.0]              # L2 pull back to the offline weights
   lmbda: [0.0, 0.9]          # 0: TD(0) on each new transition; > 0: TD(λ) over the latest `window` transitions
-  window: 8
+  window: 4          # transitions per TD(λ) update (the newest last); ~2.5x the cost of a TD(0) step
   updates_per_step: 1
 
 baselines:

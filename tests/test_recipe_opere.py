@@ -64,7 +64,9 @@ def load_stage(path: Path):
 def test_results_have_the_papers_table_shape(first_run: Path) -> None:
     results = json.loads((first_run / "results.json").read_text())
     tables = {"table1", "table2", "table3", "table4", "table1_kth", "table3_kth"}
-    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds", "drift"}
+    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds", "drift", "stages"}
+    for env in ("corridor", "cave"):  # each run's seconds per stage and per model trained
+        assert all({"data", "training", "training: ours", "training: dice", "closed loop"} <= set(run["seconds"]) for run in results["stages"][env])
     for table in tables:
         assert list(results[table]) == ["corridor", "cave"]
     for env in ("corridor", "cave"):
