@@ -29,36 +29,43 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 import numpy as np
-import opere_mc_td_utils as U
+from opere_mc_td_utils import (
+    budget, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
+    exploration_fraction, fqe_loss, frontier_scorer, kth_plan, load, load_checkpoint, nearest_scorer,
+    online_predictions, online_settings, pick_online_setting, predictor_scorer, q_scorer, q_state_values,
+    regret_picks, replay_states, save_atomic, set_progress, split_by_episode, stage_seed, target_scale,
+    train_dice, train_fqe, train_is, train_mc, with_target_probs, world_seeds,
+)
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
 from opere_rl.data import load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
-from opere_rl.envs.simulate import simulate_dataset
+from opere_rl.envs.simulate import episode_seed, simulate_dataset
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
+from opere_rl.modules import make_value_ensemble
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import fit_baselines
 from opere_rl.training import resolve_device, torch_threads
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
-RANK = 0  # this process's rank under torchrun (set in start_distributed)
+def rank() -> int:
+    """This process's rank under torchrun (0 without a process group)."""
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
 
 def start_distributed(cfg: DictConfig) -> None:
     """Under ``torchrun`` (``WORLD_SIZE`` > 1): join a gloo process group (the recipe trains on CPU) and
     take rank 0's output folder; the offline training then runs data-parallel (DDP) over the ranks
     while rank 0 alone simulates, predicts, evaluates and writes."""
-    global RANK
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return
     dist.init_process_group("gloo")
-    RANK = dist.get_rank()
     shared = [cfg.output_dir]
     dist.broadcast_object_list(shared, src=0)
     cfg.output_dir, cfg.workers = shared[0], 1
-    if RANK > 0:
+    if rank() > 0:
         cfg.progress = False
 
 
@@ -80,8 +87,8 @@ class Run:
         self.dir = Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}"
         self.target = TargetPolicy()
         self.timings: dict[str, float] = {}
-        self.worlds = U.world_seeds(seed, cfg.worlds)
-        self.kth_plan = U.kth_plan(cfg.kth, seed)
+        self.worlds = world_seeds(seed, cfg.worlds)
+        self.kth_plan = kth_plan(cfg.kth, seed)
         self.device = resolve_device(cfg.device)  # training, predictions and the online adapter
 
     def timed(self, name: str, compute):
@@ -102,15 +109,15 @@ class Run:
         """The stage's saved output, or ``compute()`` saved atomically first."""
         path = self.dir / name
         if path.exists():
-            return U.load(path)
-        torch.manual_seed(U.stage_seed(self.env_name, self.seed, name))
+            return load(path)
+        torch.manual_seed(stage_seed(self.env_name, self.seed, name))
         value = compute()
-        U.save_atomic(value, path)
+        save_atomic(value, path)
         return value
 
     def log(self, method: str):
         """The per-epoch CSV logging of one method's training (rank 0 only under torchrun)."""
-        if RANK > 0:
+        if rank() > 0:
             return None
 
         def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
@@ -123,11 +130,11 @@ class Run:
     def simulated(self, part: str, world: str | int, policy, episodes: int, sim_seed: int):
         """The dataset [N] of ``episodes`` of ``policy`` in one world, simulated through MCAP logs (rank 0), in memory."""
         folder = self.dir / part
-        if RANK == 0 and not folder.exists():
+        if rank() == 0 and not folder.exists():
             simulate_dataset(self.env(world), policy, folder, episodes=episodes, seed=sim_seed, gamma=self.cfg.data.gamma, progress=self.cfg.progress)
         barrier()
         data = with_time_left(load_dataset(folder / "dataset").storage[:], self.cfg.env.max_steps)
-        return U.with_target_probs(data, self.target)
+        return with_target_probs(data, self.target)
 
     def datasets(self) -> dict:
         """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
@@ -135,46 +142,46 @@ class Run:
         data, w = self.cfg.data, self.worlds
         train = [self.simulated(f"train_w{world}", world, BehaviourPolicy(self.seed * 100 + i), data.train_episodes, self.seed)
                  for i, world in enumerate(w["train"])]
-        sets = {"train": U.concat_datasets(train)}
+        sets = {"train": concat_datasets(train)}
         for part, count in (("validation", data.validation_episodes), ("test", data.test_episodes)):
-            sets[part] = U.concat_datasets([self.simulated(f"{part}_w{world}", world, self.target, count, self.seed + TEST_SEED_OFFSET)
+            sets[part] = concat_datasets([self.simulated(f"{part}_w{world}", world, self.target, count, self.seed + TEST_SEED_OFFSET)
                                             for world in w[part]])
         if self.kth_plan is not None:
             sets["kth"] = self.simulated("kth", "kth", self.target, self.cfg.kth.episodes, self.seed + TEST_SEED_OFFSET)
         return sets
 
     def models(self, train, validation):
-        cfg, training = self.cfg, U.budget(self.cfg.train)
-        seed = U.stage_seed(self.env_name, self.seed, "models")
+        cfg, training = self.cfg, budget(self.cfg.train)
+        seed = stage_seed(self.env_name, self.seed, "models")
         curves = self.validation_curves()  # an interrupted run's
 
         def fitted(name: str, build, fit):
             module = build().to(self.device)
             path = self.dir / "checkpoints" / f"{name}.pt"
             if path.exists():
-                return U.load_checkpoint(module, path).eval()  # a damaged or foreign checkpoint is an OpereError naming it
+                return load_checkpoint(module, path).eval()  # a damaged or foreign checkpoint is an OpereError naming it
             torch.manual_seed(seed)
             self.timed(f"training: {name}", lambda: fit(module))  # under torchrun every rank trains (DDP), rank 0 saves
-            if RANK == 0:
-                U.save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
+            if rank() == 0:
+                save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
             return module.eval()
 
         def mc(name: str):
             def fit(v):
-                curves[name] = U.train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation, cfg.train.patience)
-                if RANK == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
-                    U.save_atomic(curves, self.curves_path)
+                curves[name] = train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation, cfg.train.patience)
+                if rank() == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
+                    save_atomic(curves, self.curves_path)
             return fit
 
         m, b = cfg.model, cfg.baselines
         horizon = cfg.env.max_steps if m.time_left else None  # None: the paper's image-only network
-        scale = U.target_scale(train.get(keys.MC_RETURN)[:])
+        scale = target_scale(train.get(keys.MC_RETURN)[:])
         models = {
-            "Ours": fitted("ours", lambda: U.value_ensemble(m, m.members, seed, horizon), mc("Ours")),
-            "single network": fitted("single", lambda: U.value_ensemble(m, 1, seed, horizon), mc("single network")),
-            "IS": fitted("is", lambda: U.value_ensemble(m, m.members, seed), lambda v: U.train_is(v, train, m, training, b, seed, self.log("IS"))),
-            "FQE": fitted("fqe", lambda: U.fqe_loss(m, b, seed, scale), lambda loss: U.train_fqe(loss, train, training, seed, self.log("FQE"))),
-            "DICE": fitted("dice", lambda: U.dice_loss(m, b, seed, scale), lambda loss: U.train_dice(loss, train, training, b, seed, self.log("DICE"))),
+            "Ours": fitted("ours", lambda: make_value_ensemble(m.members, horizon=horizon, hidden=m.hidden, pretrained=m.pretrained, seed=seed), mc("Ours")),
+            "single network": fitted("single", lambda: make_value_ensemble(1, horizon=horizon, hidden=m.hidden, pretrained=m.pretrained, seed=seed), mc("single network")),
+            "IS": fitted("is", lambda: make_value_ensemble(m.members, hidden=m.hidden, pretrained=m.pretrained, seed=seed), lambda v: train_is(v, train, m, training, b, seed, self.log("IS"))),
+            "FQE": fitted("fqe", lambda: fqe_loss(m, b, seed, scale), lambda loss: train_fqe(loss, train, training, seed, self.log("FQE"))),
+            "DICE": fitted("dice", lambda: dice_loss(m, b, seed, scale), lambda loss: train_dice(loss, train, training, b, seed, self.log("DICE"))),
         }
         models.update(fit_baselines(train))
         return models
@@ -185,7 +192,7 @@ class Run:
 
     def validation_curves(self) -> dict[str, list[float]]:
         """The validation NRMSE per epoch of each early-stopped model trained so far ({} before any)."""
-        return U.load(self.curves_path) if self.curves_path.exists() else {}
+        return load(self.curves_path) if self.curves_path.exists() else {}
 
     def adapter(self, value, setting: dict) -> OnlineTDAdapter:
         """The online adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor", "lmbda"}):
@@ -200,40 +207,40 @@ class Run:
         with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
         ``online.min_gain``, :func:`opere_mc_td_utils.pick_online_setting`), with each setting's NRMSE and mean shift (the
         mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
-        episodes, truth = U.split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
-        offline = U.ensemble_predictions(models["Ours"], validation)["value"]
-        scores, shifts, settings = {}, {}, U.online_settings(self.cfg.online)
+        episodes, truth = split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
+        offline = ensemble_predictions(models["Ours"], validation)["value"]
+        scores, shifts, settings = {}, {}, online_settings(self.cfg.online)
         with torch_threads(1):
             for name, setting in settings.items():
-                value = U.online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
+                value = online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
                 scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
         curves = self.validation_curves()
-        best = U.pick_online_setting(scores, self.cfg.online.min_gain)
+        best = pick_online_setting(scores, self.cfg.online.min_gain)
         return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
                 "validation_mean_shift_by_online_setting": shifts,
                 "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
 
     def decisions(self, episodes):
         """The branching decision points of the test world's episodes, with the expert's choice (rollouts)."""
-        return U.decision_points(self.env(self.worlds["test"][0]), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
+        return decision_points(self.env(self.worlds["test"][0]), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
 
     def predictions(self, models, data, episodes, points, online: dict):
         """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
         and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
         with torch_threads(1):
-            ours = U.online_predictions(self.adapter(models["Ours"], online), episodes, "Ours: online TD(0)", points, self.stride_m)
-            single = U.online_predictions(self.adapter(models["single network"], online), episodes, "single network: online TD(0)")
-        offline = U.ensemble_predictions(models["Ours"], data)
+            ours = online_predictions(self.adapter(models["Ours"], online), episodes, "Ours: online TD(0)", points, self.stride_m)
+            single = online_predictions(self.adapter(models["single network"], online), episodes, "single network: online TD(0)")
+        offline = ensemble_predictions(models["Ours"], data)
         return {
             "truth": data.get(keys.MC_RETURN)[:, 0].clone(),
-            "x": torch.cat([U.exploration_fraction(e) for e in episodes]),
+            "x": torch.cat([exploration_fraction(e) for e in episodes]),
             "episode": data.get(keys.EPISODE)[:].clone(),
             "Ours": ours["value"], "Ours members": ours["members"], "Ours picks": ours["picks"],
             "w/o TD": offline["value"], "w/o TD members": offline["members"],
             "single network": single["value"],
-            "IS": U.ensemble_predictions(models["IS"], data)["value"],
-            "FQE": U.q_state_values(models["FQE"], data),
-            "DICE": U.q_state_values(models["DICE"], data),
+            "IS": ensemble_predictions(models["IS"], data)["value"],
+            "FQE": q_state_values(models["FQE"], data),
+            "DICE": q_state_values(models["DICE"], data),
             **{name: models[name].predict(data).float() for name in BASELINES},
         }
 
@@ -243,9 +250,9 @@ class Run:
         env, values, steps = self.env(self.worlds["test"][0]), [], []
         for index, episode in enumerate(episodes):
             picks = set(range(0, episode.shape[0], r.stride))
-            states = U.replay_states(env, U.episode_seed(self.seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
+            states = replay_states(env, episode_seed(self.seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
             truth = ground_truth_values(env, [states[t] for t in sorted(states)], self.target, r.n, self.cfg.data.gamma,
-                                        processes=r.processes, seed=U.stage_seed("gt", self.seed, index), progress=self.cfg.progress)
+                                        processes=r.processes, seed=stage_seed("gt", self.seed, index), progress=self.cfg.progress)
             offset = int(torch.nonzero(test.get(keys.EPISODE)[:] == episode.get(keys.EPISODE)[0])[0])
             steps += [offset + t for t in sorted(states)]
             values += truth.mean.tolist()
@@ -256,7 +263,7 @@ class Run:
         scorers = self.scorers(models)
         picks = {"Frontier": [p["logged"] for p in points], "Ours": predictions["Ours picks"]}
         for method in ("Nearest-frontier", "IS", "FQE", "DICE", *BASELINES):
-            picks[method] = U.regret_picks(points, scorers[method])
+            picks[method] = regret_picks(points, scorers[method])
         return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
                 "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
 
@@ -269,18 +276,18 @@ class Run:
     def scorers(self, models):
         stride = self.stride_m
         return {
-            "Frontier": U.frontier_scorer(self.target),
-            "Nearest-frontier": U.nearest_scorer(),
+            "Frontier": frontier_scorer(self.target),
+            "Nearest-frontier": nearest_scorer(),
             "IS": value_scorer(models["IS"], stride),
-            "FQE": U.q_scorer(models["FQE"]),
-            "DICE": U.q_scorer(models["DICE"]),
-            **{name: U.predictor_scorer(models[name], stride) for name in BASELINES},
+            "FQE": q_scorer(models["FQE"]),
+            "DICE": q_scorer(models["DICE"]),
+            **{name: predictor_scorer(models[name], stride) for name in BASELINES},
         }
 
     def closed_loop(self, models, world: str | int, online: dict):
         """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online)."""
         env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
-        seed = U.stage_seed("closed_loop", self.seed)
+        seed = stage_seed("closed_loop", self.seed)
         margin = self.cfg.closed_loop.hysteresis * self.return_std
         out = {}
         with torch_threads(1):
@@ -288,7 +295,7 @@ class Run:
                 adapter = self.adapter(models["Ours"], online) if method == "Ours" else None
                 scorer = value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
                 hysteresis = None if method in ("Frontier", "Nearest-frontier") else margin  # those keep their goal themselves
-                out[method] = U.closed_loop(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
+                out[method] = closed_loop_mission(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
                                             desc=f"closed loop ({world}): {method}")
         return out
 
@@ -298,11 +305,11 @@ class Run:
         sets = self.timed("data", self.datasets)
         self.return_std = float(sets["train"].get(keys.MC_RETURN).std())  # the units of the planners' hysteresis
         models = self.timed("training", lambda: self.models(sets["train"], sets["validation"]))
-        if RANK > 0:  # under torchrun the other ranks only help train
+        if rank() > 0:  # under torchrun the other ranks only help train
             return {}
         tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
         online = tuned["online"]
-        episodes = U.split_by_episode(sets["test"])
+        episodes = split_by_episode(sets["test"])
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
         predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, online)))
         results = {
@@ -313,7 +320,7 @@ class Run:
             "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], online))),
         }
         if "kth" in sets:
-            kth_episodes = U.split_by_episode(sets["kth"])
+            kth_episodes = split_by_episode(sets["kth"])
             results["kth_plan"] = Path(self.kth_plan).parent.name
             results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
                 "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], online)))
@@ -371,7 +378,7 @@ def run_one(config: dict, env_name: str, seed: int) -> dict:
     """One (environment, seed) run, in this process or a worker: its raw results."""
     cfg = OmegaConf.create(config)
     torch.set_num_threads(cfg.threads)
-    U.set_progress(cfg.progress)
+    set_progress(cfg.progress)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     logger = CSVLogger(exp_name="logs", log_dir=str(Path(cfg.output_dir)))
     return Run(cfg, env_name, seed, logger).run()
@@ -384,7 +391,7 @@ def run_all(cfg: DictConfig) -> dict[str, list[dict]]:
     done: dict[tuple[str, int], dict] = {}
     if cfg.workers == 1:
         for env_name, seed in jobs:
-            if RANK == 0:
+            if rank() == 0:
                 print(f"[{env_name} seed {seed}]", flush=True)
             done[env_name, seed] = run_one(config, env_name, seed)
     else:  # workers are quiet but for their one-line summaries; one bar over the runs here
@@ -400,10 +407,10 @@ def pipeline(cfg: DictConfig) -> None:
     started = time.perf_counter()
     check_config(cfg)
     start_distributed(cfg)
-    U.set_progress(cfg.progress)
+    set_progress(cfg.progress)
     out = Path(cfg.output_dir)
     raw = run_all(cfg)
-    if RANK > 0:
+    if rank() > 0:
         return
     results = aggregate(raw, cfg)
     results["config"] = OmegaConf.to_container(cfg, resolve=True)

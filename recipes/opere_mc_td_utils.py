@@ -32,7 +32,7 @@ from opere_rl.envs.value_planning import (
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
-    DualEncoderValueNet, FiniteHorizonValueNet, MinEnsembleValue, candidate_score_module, eval_mode,
+    MinEnsembleValue, candidate_score_module, eval_mode,
     fit_time_baselines, set_output_scale,
 )
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
@@ -216,22 +216,6 @@ def kth_plan(cfg, seed: int) -> str | None:
 
 
 # ---- models --------------------------------------------------------------------------------
-def value_ensemble(model_cfg, members: int, seed: int, horizon: int | None = None) -> MinEnsembleValue:
-    """The min-ensemble of value networks with camera + map encoders per member: finite-horizon
-    (:class:`~opere_rl.modules.FiniteHorizonValueNet`, reading ``time_left`` too) for a mission budget of
-    ``horizon`` steps, else the paper's :class:`~opere_rl.modules.DualEncoderValueNet` (images only)."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        if horizon is None:
-            return MinEnsembleValue(
-                lambda: DualEncoderValueNet(hidden=model_cfg.hidden, pretrained=model_cfg.pretrained), num_members=members
-            )
-        return MinEnsembleValue(
-            lambda: FiniteHorizonValueNet(horizon, hidden=model_cfg.hidden, pretrained=model_cfg.pretrained),
-            num_members=members, in_keys=(*IMAGE_KEYS, keys.TIME_LEFT),
-        )
-
-
 def fit_output_units(value: torch.nn.Module, data: TensorDictBase, target_key: str = keys.MC_RETURN) -> None:
     """Put ``value``'s outputs in the units of its regression targets ``data[target_key]``: a finite-horizon
     network's time baseline b(τ) and residual scale (:func:`~opere_rl.modules.fit_time_baselines`), else the
@@ -588,7 +572,7 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
     return td
 
 
-def closed_loop(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
+def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
                 hysteresis: float | None = None, desc: str = "") -> dict[str, Any]:
     """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
     (with ``hysteresis``, it keeps its current goal unless another scores that much higher:

@@ -72,7 +72,7 @@ from opere_rl import keys
 from opere_rl.argtypes import discount, positive_float, positive_int
 from opere_rl.errors import run_command
 from opere_rl.io.trajectories import ReadReport
-from opere_rl.modules import MinEnsembleValue, fit_time_baselines
+from opere_rl.modules import MinEnsembleValue, fit_time_baselines, make_value_ensemble
 from opere_rl.objectives import MCValueLoss
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, fit_baselines
@@ -88,7 +88,6 @@ from real_logs_utils import (
     check_logs,
     default_logs,
     held_out_count,
-    make_value_module,
     offline_predictions,
     online_predictions,
     output_folder,
@@ -172,7 +171,7 @@ def train(
     short training). The losses also go to
     ``work/metrics`` (TorchRL's CSV logger), the module to ``work/value_offline.pt``.
     """
-    module = make_value_module(image_keys, config.hidden, config.members, config.seed, config.episode_steps)
+    module = make_value_ensemble(config.members, horizon=config.episode_steps, image_keys=image_keys, hidden=config.hidden, seed=config.seed)
     steps = torch.cat([e.select(*module.in_keys, keys.MC_RETURN) for d in data for e in d.train])
     fit_time_baselines(module, steps[keys.TIME_LEFT], steps[keys.MC_RETURN])
     logger = CSVLogger("metrics", log_dir=str(work))

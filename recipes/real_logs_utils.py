@@ -34,7 +34,7 @@ from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import list_topics, stamp_to_ns
 from opere_rl.io.trajectories import ReadReport
 from opere_rl.metrics import nrmse, r2_score
-from opere_rl.modules import FiniteHorizonValueNet, MinEnsembleValue, eval_mode
+from opere_rl.modules import MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.online.streams import trajectory_transitions
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
@@ -203,18 +203,6 @@ def held_out_count(num_episodes: int, test_fraction: float, log: LogFile, settin
 
 # ---------------------------------------------------------------------------
 # The value module and its predictions
-
-
-def make_value_module(image_keys: Sequence[str], hidden: int, members: int, seed: int, horizon: int) -> MinEnsembleValue:
-    """The OPERE min-ensemble of finite-horizon networks (:class:`~opere_rl.modules.FiniteHorizonValueNet`)
-    on ``image_keys`` (``("map_image",)`` for a map-only state) and ``time_left``, for episodes of
-    ``horizon`` steps, initialised under ``seed``."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return MinEnsembleValue(
-            lambda: FiniteHorizonValueNet(horizon, inputs=tuple(image_keys), hidden=hidden), num_members=members,
-            in_keys=(*image_keys, keys.TIME_LEFT),
-        )
 
 
 @dataclass(frozen=True)

@@ -142,3 +142,21 @@ def test_the_scaling_variant_is_the_baseline_untrained_and_its_units_are_relativ
     assert value.tolist() == pytest.approx([6.0, 0.0])
     with pytest.raises(ValueError, match="combine"):
         FiniteHorizonValueNet(HORIZON, combine="multiply")
+
+
+def test_make_value_ensemble_is_the_hand_built_ensemble_and_leaves_the_global_rng_alone() -> None:
+    from opere_rl.modules import DualEncoderValueNet, make_value_ensemble
+
+    state = torch.random.get_rng_state()
+    built = make_value_ensemble(2, horizon=HORIZON, hidden=32, seed=7)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    torch.manual_seed(7)
+    by_hand = MinEnsembleValue(lambda: FiniteHorizonValueNet(HORIZON, hidden=32), num_members=2,
+                               in_keys=(keys.PIXELS, keys.MAP_IMAGE, keys.TIME_LEFT))
+    assert built.in_keys == by_hand.in_keys and built.state_dict().keys() == by_hand.state_dict().keys()
+    assert all(torch.equal(a, b) for a, b in zip(built.state_dict().values(), by_hand.state_dict().values()))
+
+    image_only = make_value_ensemble(1, image_keys=(keys.MAP_IMAGE,), hidden=32, seed=7)
+    assert image_only.in_keys == [keys.MAP_IMAGE] and isinstance(image_only.members[0], DualEncoderValueNet)
+    td = TensorDict({keys.MAP_IMAGE: images(3, 4)}, batch_size=[3])
+    assert image_only.eval()(td)[keys.STATE_VALUE].shape == (3, 1)

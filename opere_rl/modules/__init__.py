@@ -3,6 +3,7 @@
 from opere_rl.modules.candidates import CandidateScoreNet, candidate_score_module, squash_features
 from opere_rl.modules.horizon import FiniteHorizonValueNet, TimeBaseline, fit_time_baselines, time_baseline_of
 from opere_rl.modules.encoders import MobileNetV3SmallEncoder, build_encoder, imagenet_checkpoint_path
+from opere_rl.modules.factory import make_value_ensemble
 from opere_rl.modules.value import DualEncoderValueNet, MinEnsembleValue, OutputScale, eval_mode, set_output_scale
 
 __all__ = [
@@ -18,6 +19,7 @@ __all__ = [
     "eval_mode",
     "fit_time_baselines",
     "imagenet_checkpoint_path",
+    "make_value_ensemble",
     "set_output_scale",
     "squash_features",
     "time_baseline_of",
