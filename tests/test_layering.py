@@ -1,5 +1,6 @@
-"""The package's import graph: no new import cycle between its modules, and no new private name
-imported from another module (issue 16's rules, which hold for every change).
+"""The package's import graph: every import goes down the layers of DESIGN.md (or stays in its own),
+no new import cycle between its modules, and no new private name imported from another module
+(issue 16's rules, which hold for every change).
 
 The graph is read from the source (``ast``: every ``import``/``from … import`` of an ``opere_rl``
 module, at any depth of the file, ``TYPE_CHECKING`` blocks included). Tolerated exceptions would be
@@ -113,6 +114,53 @@ def test_no_new_import_cycle_between_modules_or_folders() -> None:
             f"new cycles: {[sorted(c) for c in found - known]}; "
             f"cycles gone (remove them from {name}): {[sorted(c) for c in known - found]}"
         )
+
+
+#: The layers, from the ground up (DESIGN.md, "Package layout and layers"): a module (or every module of a
+#: folder) and the rank of its layer. The longest matching prefix decides; every module must match one.
+LAYERS: dict[str, int] = {
+    "opere_rl.keys": 0, "opere_rl.errors": 0, "opere_rl.argtypes": 0, "opere_rl.messages": 0,
+    "opere_rl.rewards": 1, "opere_rl.metrics": 1,
+    "opere_rl.mapping": 2, "opere_rl.io": 2,  # beside each other: neither imports the other
+    "opere_rl.io.trajectories": 3, "opere_rl.io.logs": 3,  # sensor stream -> steps, over mapping and the readers
+    "opere_rl.data": 4,
+    "opere_rl.modules": 5, "opere_rl.training": 5, "opere_rl.predictors": 5,
+    "opere_rl.objectives": 6,
+    "opere_rl.ope": 7,
+    "opere_rl.envs": 8,
+    "opere_rl.online": 9,
+    "opere_rl": 10, "opere_rl.cli": 10, "opere_rl.plotting": 10,  # the package's own __init__ and the entry points
+}
+
+
+def layer_of(module: str) -> int:
+    matches = [prefix for prefix in LAYERS if module == prefix or module.startswith(prefix + ".")]
+    assert matches, f"{module} is in no layer: add it to LAYERS (and to DESIGN.md's layout)"
+    return LAYERS[max(matches, key=len)]
+
+
+def layer_violations(edges: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """(importer, imported) of every import of a higher layer, and of another folder of the same layer
+    (``mapping`` and ``io``, both layer 2, stay apart); the package's own ``__init__`` may import any."""
+    def folder(module: str) -> str:
+        return ".".join(module.split(".")[:2])
+    return sorted((a, b) for a, targets in edges.items() for b in targets
+                  if layer_of(b) > layer_of(a) or (layer_of(b) == layer_of(a) and folder(a) != folder(b) and a != "opere_rl"))
+
+
+def test_imports_go_down_the_layers() -> None:
+    edges, _ = graph()
+    assert layer_violations(edges) == [], "imports up the layers or across one layer's folders (importer, imported)"
+
+
+def test_the_layer_check_finds_planted_upward_and_sideways_imports() -> None:
+    planted = {
+        "opere_rl.modules.value": {"opere_rl.envs.exploration", "opere_rl.keys"},  # up, and down (fine)
+        "opere_rl.mapping.state": {"opere_rl.io.carmen"},  # sideways within layer 2
+        "opere_rl.io.trajectories": {"opere_rl.mapping.state", "opere_rl.io.stream"},  # down, and within io: fine
+    }
+    assert layer_violations(planted) == [("opere_rl.mapping.state", "opere_rl.io.carmen"),
+                                         ("opere_rl.modules.value", "opere_rl.envs.exploration")]
 
 
 def test_no_new_private_import_across_modules() -> None:
