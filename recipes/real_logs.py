@@ -71,6 +71,7 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.argtypes import discount, positive_float, positive_int
 from opere_rl.errors import run_command
+from opere_rl.io.mcap_annotate import copy_with_json_channel
 from opere_rl.io.trajectories import ReadReport
 from opere_rl.modules import MinEnsembleValue, fit_time_baselines, make_value_ensemble
 from opere_rl.objectives import MCValueLoss
@@ -79,10 +80,12 @@ from opere_rl.predictors import COVERAGE_ONLY, fit_baselines
 from opere_rl.training import OfflineTraining, torch_threads, train_offline
 
 from real_logs_utils import (
+    VALUE_SCHEMA,
+    VALUE_SCHEMA_NAME,
+    VALUE_TOPIC,
     LogFile,
     Predictions,
     ReadSettings,
-    annotate_mcap,
     baseline_inputs,
     as_mcap,
     check_logs,
@@ -259,7 +262,8 @@ def evaluate_log(
         "annotated_log": f"logs/{name}_value.mcap",
     }
     records = value_records(data.test, online, offline)
-    counts = annotate_mcap(data.mcap, work / entry["annotated_log"], records, progress=progress, desc=name)
+    counts = copy_with_json_channel(data.mcap, work / entry["annotated_log"], VALUE_TOPIC, VALUE_SCHEMA_NAME, VALUE_SCHEMA, records,
+                                    library="opere_rl recipes/real_logs.py", progress=progress, desc=name)
     entry["annotated_messages"] = dict(sorted(counts.items()))
     plot_values(work / entry["figure"], name, data.test, with_td, without_td, baseline_values, entry, data.log.carmen)
     entry["seconds"] = {"read": data.seconds, "online": predicted - start, "write": time.perf_counter() - predicted}

@@ -10,7 +10,6 @@ Every episode here is a flat TensorDict ``[T]`` in the key contract
 from __future__ import annotations
 
 import contextlib
-import heapq
 import json
 import math
 import os
@@ -309,59 +308,6 @@ def value_records(
             }
             records.append((ns, json.dumps(record, allow_nan=False).encode()))
     return sorted(records, key=lambda r: r[0])
-
-
-def annotate_mcap(source: Path, target: Path, records: Iterable[tuple[int, bytes]], *, progress: bool, desc: str) -> Counter:
-    """Copy ``source`` to ``target`` with every message, metadata record and attachment, plus the
-    ``records`` (log time ns, JSON payload) as the ``/exploration/value`` channel (replacing one already there).
-
-    Messages go out in log-time order (a record after the original messages of the same time), with
-    their channels, schemas, log and publish times, sequence numbers and bytes unchanged.
-
-    Returns:
-        messages written per topic.
-    """
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
-    counts: Counter = Counter()
-    with open(source, "rb") as src, open(target, "wb") as dst:
-        reader = make_reader(src)
-        writer = Writer(dst, compression=CompressionType.ZSTD, enable_data_crcs=True)
-        writer.start(profile=reader.get_header().profile, library="opere_rl recipes/real_logs.py")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        value_schema = writer.register_schema(VALUE_SCHEMA_NAME, "jsonschema", json.dumps(VALUE_SCHEMA).encode())
-        value_channel = writer.register_channel(VALUE_TOPIC, "json", value_schema)
-        originals = (
-            (message.log_time, 0, schema, channel, message)
-            for schema, channel, message in reader.iter_messages(log_time_order=True)
-            if channel.topic != VALUE_TOPIC
-        )
-        added = ((ns, 1, None, None, payload) for ns, payload in records)
-        with tqdm(desc=f"write {desc}", unit="msg", disable=not progress, leave=False) as bar:
-            for log_time, is_value, schema, channel, message in heapq.merge(originals, added, key=lambda m: m[:2]):
-                if is_value:
-                    writer.add_message(value_channel, log_time, message, log_time, counts[VALUE_TOPIC])
-                    counts[VALUE_TOPIC] += 1
-                else:
-                    channel_id = channels.get(channel.id)
-                    if channel_id is None:
-                        if schema is not None and schema.id not in schemas:
-                            schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                        schema_id = 0 if schema is None else schemas[schema.id]
-                        channel_id = channels[channel.id] = writer.register_channel(
-                            channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
-                        )
-                    writer.add_message(channel_id, message.log_time, message.data, message.publish_time, message.sequence)
-                    counts[channel.topic] += 1
-                bar.update()
-        for metadata in reader.iter_metadata():
-            writer.add_metadata(metadata.name, dict(metadata.metadata))
-        for attachment in reader.iter_attachments():
-            writer.add_attachment(attachment.create_time, attachment.log_time, attachment.name, attachment.media_type, attachment.data)
-        writer.finish()
-    return counts
 
 
 def write_predictions_csv(path: Path, rows: Iterable[dict]) -> None:

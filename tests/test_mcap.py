@@ -989,3 +989,29 @@ def test_record_fields_cover_every_record_kind(pristine):
     assert {0x01, 0x02, 0x03, 0x04, 0x06, 0x08} <= opcodes
     assert (0x05 in opcodes) == (path.parent.name.startswith("damage_none"))
     assert len(fields) == len(set(fields))
+
+
+def test_a_copy_with_a_json_channel_keeps_every_original_message_and_replaces_an_old_one(tmp_path):
+    from mcap.reader import make_reader
+
+    from opere_rl.io.mcap_annotate import copy_with_json_channel
+
+    source = write_and_path(tmp_path / "log.mcap", every_type_stream())
+    schema = {"type": "object", "properties": {"v": {"type": "number"}}}
+    first = [(1_500_000_000, b'{"v": 1.0}'), (2_000_000_000, b'{"v": 2.0}')]
+    once = copy_with_json_channel(source, tmp_path / "once.mcap", "/value", "test/Value", schema, first)
+    # a second pass replaces the channel: only the new records are on it
+    again = copy_with_json_channel(tmp_path / "once.mcap", tmp_path / "twice.mcap", "/value", "test/Value", schema, [(3, b'{"v": 3.0}')])
+
+    def messages(path):
+        with open(path, "rb") as f:
+            return [(c.topic, c.message_encoding, s.name if s else None, m.log_time, m.publish_time, m.sequence, m.data)
+                    for s, c, m in make_reader(f).iter_messages(log_time_order=True)]
+
+    original = messages(source)
+    copied = messages(tmp_path / "twice.mcap")
+    assert [m for m in copied if m[0] != "/value"] == original
+    assert [(m[1], m[2], m[3], m[5], m[6]) for m in copied if m[0] == "/value"] == [("json", "test/Value", 3, 0, b'{"v": 3.0}')]
+    assert once["/value"] == 2 and again["/value"] == 1 and sum(again.values()) == len(original) + 1
+    log_times = [m[3] for m in copied]
+    assert log_times == sorted(log_times)
