@@ -123,6 +123,7 @@ LAYERS: dict[str, int] = {
     "opere_rl.rewards": 1, "opere_rl.metrics": 1,
     "opere_rl.mapping": 2, "opere_rl.io": 2,  # beside each other: neither imports the other
     "opere_rl.io.trajectories": 3, "opere_rl.io.logs": 3,  # sensor stream -> steps, over mapping and the readers
+    "opere_rl.io.trajectory_options": 3, "opere_rl.io.sensor_state": 3,  # split out of trajectories, over mapping
     "opere_rl.data": 4,
     "opere_rl.modules": 5, "opere_rl.training": 5, "opere_rl.predictors": 5,
     "opere_rl.objectives": 6,

@@ -6,7 +6,7 @@ inflated by its radius; a straight line where that is clear) and drives toward
 it at its speed for the cycle. Then its sensors fire on the true world: a
 LiDAR scan, a camera frame (column ray casting) and object detections (in the
 camera frustum with line of sight). These sensor messages go through the same
-:class:`~opere_rl.io.trajectories.SensorState` that reads real logs, so a state
+:class:`~opere_rl.io.sensor_state.SensorState` that reads real logs, so a state
 from the simulator means what a state from a log means, and a recorded
 episode read back from MCAP gives the same trajectory.
 """
@@ -20,20 +20,30 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from scipy import ndimage
 
 from opere_rl import keys
 from opere_rl.envs.goals import GoalGuard
 from opere_rl.envs.inflation import InflatedObstacles
-from opere_rl.envs.planning import astar, follow_path
+from opere_rl.envs.planning import (
+    astar,
+    clear_of_sides,
+    coarse_centre,
+    coarsen,
+    connected_component,
+    follow_path,
+    gap_to_goal,
+    polyline_length,
+    remaining_waypoints,
+    segment_clear,
+)
 from opere_rl.envs.render import CameraModel, render_camera
 from opere_rl.envs.sensors import cast_ranges, objects_in_view, scan_layout, scan_with_ranges
 from opere_rl.envs.topdown import render_topdown
 from opere_rl.envs.worlds import World, make_world
 from opere_rl.messages import CameraFrame, Detection, Detections, LaserScan, Pose2D, SensorMessage
-from opere_rl.io.trajectories import SensorState, TrajectoryOptions
+from opere_rl.io.sensor_state import SensorState
+from opere_rl.io.trajectory_options import TrajectoryOptions
 from opere_rl.mapping.frontiers import CandidateOptions, candidate_viewpoints
-from opere_rl.mapping.raycast import traverse
 from opere_rl.mapping.state import MappingOptions
 from opere_rl.rewards import RewardWeights, coverage_reward
 
@@ -45,8 +55,6 @@ SAME_GOAL_M = 0.3
 UNREACHABLE_RADIUS_M = 1.0
 #: The LiDAR's minimum range (metres): nearer returns read -inf.
 LIDAR_RANGE_MIN_M = 0.05
-#: Where along a segment (fractions of its length) a straight-line check looks first.
-_SEGMENT_SAMPLES = np.linspace(0.0, 1.0, 10)[1:-1]
 
 
 class ExplorationEnv(gym.Env):
@@ -202,7 +210,7 @@ class ExplorationEnv(gym.Env):
             path, reaches = cached_path, cached_reaches
         else:
             path, reaches, widen = self._plan(here, goal)
-            if widen and _gap(path, here, goal) > UNREACHABLE_RADIUS_M:
+            if widen and gap_to_goal(path, here, goal) > UNREACHABLE_RADIUS_M:
                 # The way round may leave the search box: look at the whole map.
                 path, reaches, _ = self._plan(here, goal, margin_m=float(max(self.world.size_m)))
         stride = self.speed_mps * self.step_dt_s
@@ -210,9 +218,9 @@ class ExplorationEnv(gym.Env):
         stuck = not reaches and np.hypot(*(end - here)) < stride  # this cycle ends as near as the known map allows
         state["path"] = path
         position, yaw, _ = follow_path(path, here, stride, yaw=pose.yaw)
-        ahead = _remaining(path, here, stride)
+        ahead = remaining_waypoints(path, here, stride)
         state["plan"] = (goal, ahead, reaches)
-        to_go = _path_length(ahead, position) + (0.0 if reaches else _gap(path, here, goal))
+        to_go = polyline_length(ahead, position) + (0.0 if reaches else gap_to_goal(path, here, goal))
         return position, yaw, to_go, stuck
 
     def render(self) -> np.ndarray | None:
@@ -349,31 +357,31 @@ class ExplorationEnv(gym.Env):
         start, goal = (int(sv), int(su)), (int(gv), int(gu))
         clear = traversable.copy()
         clear[start] = clear[goal] = True
-        if _segment_clear(clear, su, sv, gu, gv):
+        if segment_clear(clear, su, sv, gu, gv):
             return goal_xy.reshape(1, 2), True, False
-        coarse = _coarsen(traversable, factor)
+        coarse = coarsen(traversable, factor)
         coarse_start, coarse_goal = (start[0] // factor, start[1] // factor), (goal[0] // factor, goal[1] // factor)
         coarse[coarse_start] = True
-        component = _component(coarse, coarse_start)
+        component = connected_component(coarse, coarse_start)
         if np.count_nonzero(component) < 4:  # hemmed in by inflated walls: plan on plain free space to get out
             factor, coarse = 1, free.copy()
             coarse_start, coarse_goal = start, goal
             coarse[coarse_start] = True
-            component = _component(coarse, coarse_start)
+            component = connected_component(coarse, coarse_start)
         # Free space reaching the box's edge (its last whole coarse cell, or the part block past it) may go on outside.
         open_sides = (rows.start > 0, rows.stop < grid.shape[0], cols.start > 0, cols.stop < grid.shape[1])
-        confined = _clear_of_sides(component, 2, open_sides)
+        confined = clear_of_sides(component, 2, open_sides)
         reaches = bool(component[coarse_goal])
         widen = not reaches and bool(traversable[goal]) and not confined  # frontier goals lie on free cells
         if not reaches:
             r, c = np.nonzero(component)
             nearest = int(np.argmin((r - coarse_goal[0]) ** 2 + (c - coarse_goal[1]) ** 2))
             coarse_goal = (int(r[nearest]), int(c[nearest]))
-            goal_xy = np.array(grid.cell_centres(*_coarse_centre(coarse_goal, factor, rows, cols)))
+            goal_xy = np.array(grid.cell_centres(*coarse_centre(coarse_goal, factor, rows, cols)))
         cells = astar(coarse, coarse_start, coarse_goal)
         if cells is None:
             return np.zeros((0, 2)), False, widen
-        waypoints = np.stack(grid.cell_centres(*_coarse_centre(np.array(cells[1:-1]).reshape(-1, 2).T, factor, rows, cols)), axis=1)
+        waypoints = np.stack(grid.cell_centres(*coarse_centre(np.array(cells[1:-1]).reshape(-1, 2).T, factor, rows, cols)), axis=1)
         return np.vstack([waypoints, np.reshape(goal_xy, (1, 2))]).astype(np.float64), reaches, widen
 
     def _info(self) -> dict[str, Any]:
@@ -407,68 +415,6 @@ class ExplorationEnv(gym.Env):
 
     def _copy_observation(self) -> dict[str, np.ndarray]:
         return {key: value.copy() for key, value in self._state["observation"].items()}
-
-
-def _gap(path: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
-    """Metres between the goal and where ``path`` (from ``start``) ends."""
-    return float(np.hypot(*(goal - (path[-1] if len(path) else start))))
-
-
-def _segment_clear(clear: np.ndarray, u0: float, v0: float, u1: float, v1: float) -> bool:
-    """Whether every cell of ``clear`` [H, W] that the segment (u0, v0) → (u1, v1) (cell units)
-    passes is True. The cells under a few points along it are looked at first: one of them
-    blocked settles it (the usual case) without the whole traversal."""
-    t = _SEGMENT_SAMPLES
-    if not clear[np.floor(v0 + t * (v1 - v0)).astype(np.int64), np.floor(u0 + t * (u1 - u0)).astype(np.int64)].all():
-        return False
-    line = traverse(np.array([u0]), np.array([v0]), np.array([u1]), np.array([v1]))
-    return bool(clear[line.row, line.col].all())
-
-
-def _remaining(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:
-    """float [P', 2]: the waypoints of ``path`` (from ``start``) not yet reached after ``distance`` metres."""
-    points = np.vstack([start.reshape(1, 2), path])
-    reached_at = np.cumsum(np.hypot(*np.diff(points, axis=0).T))
-    return path[reached_at > distance + 1e-9]
-
-
-def _coarsen(traversable: np.ndarray, factor: int) -> np.ndarray:
-    """bool [ceil(H/f), ceil(W/f)]: blocks of f×f cells that are wholly traversable (cells past the edge are not)."""
-    height, width = traversable.shape
-    padded = np.zeros((-(-height // factor) * factor, -(-width // factor) * factor), dtype=bool)
-    padded[:height, :width] = traversable
-    coarse = padded[::factor, ::factor].copy()
-    for dr in range(factor):
-        for dc in range(factor):
-            coarse &= padded[dr::factor, dc::factor]
-    return coarse
-
-
-def _clear_of_sides(mask: np.ndarray, band: int, sides: tuple[bool, bool, bool, bool]) -> bool:
-    """Whether ``mask`` [H, W] has no True cell within ``band`` cells of the chosen sides (top, bottom, left, right)."""
-    top, bottom, left, right = sides
-    return not (
-        (top and mask[:band].any()) or (bottom and mask[-band:].any())
-        or (left and mask[:, :band].any()) or (right and mask[:, -band:].any())
-    )
-
-
-def _component(traversable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
-    """bool [H, W]: the cells 4-connected to ``cell`` through traversable cells (A*, which
-    cuts no corners, reaches exactly these)."""
-    labels = ndimage.label(traversable)[0]
-    return labels == labels[cell]
-
-
-def _coarse_centre(cell: tuple | np.ndarray, factor: int, rows: slice, cols: slice) -> tuple:
-    """Fine-grid (row, col) coordinates of a coarse cell's centre (or of cells: rows [N], cols [N]), in the full grid."""
-    return (cell[0] + 0.5) * factor - 0.5 + rows.start, (cell[1] + 0.5) * factor - 0.5 + cols.start
-
-
-def _path_length(waypoints: np.ndarray, start: np.ndarray) -> float:
-    """Metres along start → waypoints[0] → … → waypoints[-1] (0 without waypoints)."""
-    points = np.vstack([np.reshape(start, (1, 2)), waypoints])
-    return float(np.hypot(*np.diff(points, axis=0).T).sum())
 
 
 def _to_world(pose: Pose2D, robot_xy: np.ndarray) -> np.ndarray:

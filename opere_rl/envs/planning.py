@@ -1,5 +1,7 @@
 """Grid path planning for the simulated robot: obstacle inflation, A*, Dijkstra
-distance fields and following a planned polyline.
+distance fields, the coarse-grid and straight-line checks a planner makes
+(coarsening, connected components, clear segments) and following a planned
+polyline (how far along it, how much of it is left, how short of its goal it ends).
 
 Grids are bool [H, W] arrays indexed (row, col); ``True`` marks a traversable
 cell. Moves go to the 8 neighbours, straight ones cost 1 and diagonal ones
@@ -18,6 +20,8 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from opere_rl.mapping.raycast import traverse
+
 Cell = tuple[int, int]
 
 _SQRT2 = math.sqrt(2.0)
@@ -31,6 +35,9 @@ _DIAGONAL = ((-1, -1), (-1, 1), (1, -1), (1, 1))
 # exact for paths of fewer than about 18,000 steps.
 _UNIT = 10**9
 _DIAGONAL_UNITS = round(_SQRT2 * _UNIT)
+
+#: Where along a segment (fractions of its length) a straight-line check looks first.
+_SEGMENT_SAMPLES = np.linspace(0.0, 1.0, 10)[1:-1]
 
 
 def disc(radius_cells: int) -> np.ndarray:
@@ -230,6 +237,50 @@ def path_distance_field(traversable: np.ndarray, start: Cell) -> np.ndarray:
     return field
 
 
+def coarsen(traversable: np.ndarray, factor: int) -> np.ndarray:
+    """bool [ceil(H/f), ceil(W/f)]: blocks of f×f cells that are wholly traversable (cells past the edge are not)."""
+    height, width = traversable.shape
+    padded = np.zeros((-(-height // factor) * factor, -(-width // factor) * factor), dtype=bool)
+    padded[:height, :width] = traversable
+    coarse = padded[::factor, ::factor].copy()
+    for dr in range(factor):
+        for dc in range(factor):
+            coarse &= padded[dr::factor, dc::factor]
+    return coarse
+
+
+def connected_component(traversable: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
+    """bool [H, W]: the cells 4-connected to ``cell`` through traversable cells (A*, which
+    cuts no corners, reaches exactly these)."""
+    labels = ndimage.label(traversable)[0]
+    return labels == labels[cell]
+
+
+def clear_of_sides(mask: np.ndarray, band: int, sides: tuple[bool, bool, bool, bool]) -> bool:
+    """Whether ``mask`` [H, W] has no True cell within ``band`` cells of the chosen sides (top, bottom, left, right)."""
+    top, bottom, left, right = sides
+    return not (
+        (top and mask[:band].any()) or (bottom and mask[-band:].any())
+        or (left and mask[:, :band].any()) or (right and mask[:, -band:].any())
+    )
+
+
+def coarse_centre(cell: tuple | np.ndarray, factor: int, rows: slice, cols: slice) -> tuple:
+    """Fine-grid (row, col) coordinates of a coarse cell's centre (or of cells: rows [N], cols [N]), in the full grid."""
+    return (cell[0] + 0.5) * factor - 0.5 + rows.start, (cell[1] + 0.5) * factor - 0.5 + cols.start
+
+
+def segment_clear(clear: np.ndarray, u0: float, v0: float, u1: float, v1: float) -> bool:
+    """Whether every cell of ``clear`` [H, W] that the segment (u0, v0) → (u1, v1) (cell units)
+    passes is True. The cells under a few points along it are looked at first: one of them
+    blocked settles it (the usual case) without the whole traversal."""
+    t = _SEGMENT_SAMPLES
+    if not clear[np.floor(v0 + t * (v1 - v0)).astype(np.int64), np.floor(u0 + t * (u1 - u0)).astype(np.int64)].all():
+        return False
+    line = traverse(np.array([u0]), np.array([v0]), np.array([u1]), np.array([v1]))
+    return bool(clear[line.row, line.col].all())
+
+
 def follow_path(
     path_xy: np.ndarray, start_xy: np.ndarray, distance_m: float, *, yaw: float = 0.0
 ) -> tuple[np.ndarray, float, bool]:
@@ -272,3 +323,21 @@ def follow_path(
 def _heading(segment: np.ndarray) -> float:
     """The yaw (radians) of a 2D direction."""
     return float(math.atan2(segment[1], segment[0]))
+
+
+def remaining_waypoints(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:
+    """float [P', 2]: the waypoints of ``path`` (from ``start``) not yet reached after ``distance`` metres."""
+    points = np.vstack([start.reshape(1, 2), path])
+    reached_at = np.cumsum(np.hypot(*np.diff(points, axis=0).T))
+    return path[reached_at > distance + 1e-9]
+
+
+def polyline_length(waypoints: np.ndarray, start: np.ndarray) -> float:
+    """Metres along start → waypoints[0] → … → waypoints[-1] (0 without waypoints)."""
+    points = np.vstack([np.reshape(start, (1, 2)), waypoints])
+    return float(np.hypot(*np.diff(points, axis=0).T).sum())
+
+
+def gap_to_goal(path: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
+    """Metres between the goal and where ``path`` (from ``start``) ends."""
+    return float(np.hypot(*(goal - (path[-1] if len(path) else start))))

@@ -28,9 +28,8 @@ it) and the next one starts at the following tick with a fresh map. With
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable, Iterator, Literal
+from dataclasses import dataclass
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -38,79 +37,28 @@ from tensordict import TensorDict
 
 from opere_rl import keys
 from opere_rl.errors import OpereError
-from opere_rl.messages import CameraFrame, Decision, Detections, LaserScan, PointCloud, Pose2D, SensorMessage
+from opere_rl.messages import Decision, SensorMessage
+from opere_rl.io.images import square_image
+from opere_rl.io.sensor_state import SensorState
 from opere_rl.io.stream import reorder_by_stamp
-from opere_rl.mapping.frontiers import ViewpointFilter
-from opere_rl.mapping.pointcloud import pointcloud_to_scan
-from opere_rl.mapping.state import ExplorationMapper, MappingOptions
+from opere_rl.io.trajectory_options import Gap, GapPolicy, ReadReport, TrajectoryOptions, trajectory_options
 from opere_rl.rewards import RewardWeights, coverage_reward
 
-GapPolicy = Literal["split", "hold", "error"]
-
-
-@dataclass(frozen=True)
-class TrajectoryOptions:
-    """How a sensor stream becomes decision steps."""
-
-    rate_hz: float = 2.0  # the paper's global-planner rate
-    max_gap_s: float = 5.0
-    on_gap: GapPolicy = "split"
-    camera_size: int = 64  # pixels is uint8 [3, camera_size, camera_size]
-    reward_weights: RewardWeights = field(default_factory=RewardWeights)
-    mapping: MappingOptions = field(default_factory=MappingOptions)
-    reorder_window_s: float = 1.0  # see opere_rl.io.stream.reorder_by_stamp
-    cloud_beams: int = 720  # PointCloud2 → scan azimuth bins
-    episode_steps: int | None = None  # cut episodes after this many steps (fresh map); None: no cut
-    stamps: bool = False  # store each step's log time as ``stamp``
-
-    def __post_init__(self) -> None:
-        if self.rate_hz <= 0:
-            raise ValueError(f"rate_hz must be positive, got {self.rate_hz}")
-        if self.episode_steps is not None and self.episode_steps < 1:
-            raise ValueError(f"episode_steps must be at least 1, got {self.episode_steps}")
-        if self.on_gap not in ("split", "hold", "error"):
-            raise ValueError(f"on_gap must be 'split', 'hold' or 'error', got {self.on_gap!r}")
-
-
-@dataclass(frozen=True)
-class Gap:
-    """A required stream's silence longer than ``max_gap_s``: from its last
-    message at ``start`` to the tick at ``end`` where it was noticed."""
-
-    stream: str
-    start: float
-    end: float
-
-    def __str__(self) -> str:
-        return f"{self.stream} silent for {self.end - self.start:.1f} s (t={self.start:.3f}..{self.end:.3f})"
-
-
-@dataclass
-class ReadReport:
-    """What reading one log met: messages per type, gaps, episodes and steps."""
-
-    source: str
-    messages: Counter = field(default_factory=Counter)
-    gaps: list[Gap] = field(default_factory=list)
-    episodes: int = 0
-    steps: int = 0
-    dropped_episodes: int = 0  # too short to hold a transition
-    scans_without_pose: int = 0
-    mcap_stats: object | None = None  # opere_rl.io.mcap.ReadStats of an MCAP log
-
-    def summary(self) -> str:
-        gaps = "; ".join(str(g) for g in self.gaps) or "none"
-        text = (
-            f"{self.source}: {self.episodes} episodes, {self.steps} steps from "
-            f"{sum(self.messages.values())} messages; gaps: {gaps}"
-        )
-        stats = self.mcap_stats
-        if stats is not None and stats.recovered:
-            text += (
-                f"; recovered the readable part: {stats.bytes_used} of {stats.bytes_total} bytes, "
-                f"{sum(stats.messages.values())} messages, {stats.seconds:.1f} s of log ({stats.stop_reason})"
-            )
-        return text
+#: This module's own names and, kept importable from here, those of the modules it was split into.
+__all__ = [
+    "Gap",
+    "GapPolicy",
+    "ReadReport",
+    "SensorState",
+    "Tick",
+    "TrajectoryBuilder",
+    "TrajectoryOptions",
+    "build_episodes",
+    "concatenate",
+    "episode_tensordict",
+    "square_image",
+    "trajectory_options",
+]
 
 
 @dataclass
@@ -120,63 +68,6 @@ class Tick:
     observation: dict[str, np.ndarray]
     decision: Decision | None
     stamp: float | None = None
-
-
-class SensorState:
-    """The mapping core driven by a sensor stream: the map, the latest pose and
-    camera frame, and when each stream last spoke.
-
-    The log reader (:class:`TrajectoryBuilder`) and the simulator both feed
-    their messages through this, so a state means the same thing from either.
-    """
-
-    def __init__(self, options: TrajectoryOptions = TrajectoryOptions()):
-        self.options = options
-        self.mapper = ExplorationMapper(options.mapping)
-        self.pose: Pose2D | None = None
-        self.frame: CameraFrame | None = None
-        self.last: dict[str, float] = {}  # stream ("scan", "pose", "camera") -> stamp of its last message
-        self.scans_without_pose = 0
-
-    def feed(self, message: SensorMessage) -> None:
-        """Fold one message in: poses and frames are remembered, scans (and clouds,
-        reduced to scans) update the map at the latest pose composed with the
-        sensor's mount, detections count objects."""
-        if isinstance(message, Pose2D):
-            self.pose = message
-            self.last["pose"] = message.stamp
-        elif isinstance(message, (LaserScan, PointCloud)):
-            self.last["scan"] = message.stamp
-            scan = message
-            if isinstance(message, PointCloud):
-                scan = pointcloud_to_scan(message, beams=self.options.cloud_beams)
-            if self.pose is None:
-                self.scans_without_pose += 1
-            else:
-                self.mapper.observe_scan(scan, self.pose.then(scan.mount, scan.frame_id))
-        elif isinstance(message, CameraFrame):
-            self.frame = message
-            self.last["camera"] = message.stamp
-        elif isinstance(message, Detections):
-            self.mapper.observe_detections(message)
-
-    def reset_map(self) -> None:
-        """A fresh map (a new episode); the latest pose and frame are kept."""
-        self.mapper = ExplorationMapper(self.options.mapping)
-
-    def observation(
-        self, *, camera: bool, decision: Decision | None = None, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None
-    ) -> dict[str, np.ndarray]:
-        """The state at the latest pose: the mapper's keys, ``pixels`` (with
-        ``camera``), and the candidates of ``decision`` where one is given
-        (else the mapper's, none of them ruled out by ``keep``, those ``first`` marks first)."""
-        observation = self.mapper.observation(self.pose, candidates=decision is None, keep=keep, first=first)
-        if camera:
-            observation[keys.PIXELS] = square_image(self.frame.image, self.options.camera_size)
-        if decision is not None:
-            observation[keys.CANDIDATES] = np.asarray(decision.candidates, dtype=np.float32)
-            observation[keys.CANDIDATE_MASK] = np.asarray(decision.mask, dtype=bool)
-        return observation
 
 
 class TrajectoryBuilder:
@@ -305,19 +196,6 @@ class TrajectoryBuilder:
         return [episode]
 
 
-def square_image(image: np.ndarray, size: int) -> np.ndarray:
-    """Centre square crop of an [H, W, 3] uint8 image, area-resized to uint8 [3, size, size]."""
-    height, width = image.shape[:2]
-    side = min(height, width)
-    top, left = (height - side) // 2, (width - side) // 2
-    crop = np.ascontiguousarray(image[top : top + side, left : left + side].transpose(2, 0, 1))
-    if side == size:
-        return crop
-    chw = torch.from_numpy(crop).unsqueeze(0).to(torch.float32)
-    chw = torch.nn.functional.interpolate(chw, size=(size, size), mode="area")
-    return chw.squeeze(0).round().clamp(0, 255).to(torch.uint8).numpy()
-
-
 def episode_tensordict(ticks: list[Tick], *, episode: int, truncated: bool, weights: RewardWeights) -> TensorDict:
     """Stack T+1 ticks into T transitions (flat [T], the key contract).
 
@@ -384,20 +262,6 @@ def build_episodes(
             on_message(message)
         yield from builder.feed(message)
     yield from builder.finish()
-
-
-def trajectory_options(**options) -> TrajectoryOptions:
-    """:class:`TrajectoryOptions` from flat keyword options: its own fields, plus
-    :class:`~opere_rl.mapping.state.MappingOptions` fields (``camera_fov_deg``,
-    ``resolution``, ``map_size``, ...) which go to ``mapping``."""
-    mapping_fields = set(MappingOptions.__dataclass_fields__)
-    own_fields = set(TrajectoryOptions.__dataclass_fields__)
-    unknown = set(options) - mapping_fields - own_fields
-    if unknown:
-        raise TypeError(f"unknown trajectory options: {', '.join(sorted(unknown))}")
-    mapping = options.pop("mapping", MappingOptions())
-    mapping = replace(mapping, **{k: options.pop(k) for k in list(options) if k in mapping_fields})
-    return TrajectoryOptions(mapping=mapping, **options)
 
 
 def concatenate(episodes: Iterable[TensorDict], source: str) -> TensorDict:
