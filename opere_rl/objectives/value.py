@@ -18,7 +18,6 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, distance_loss
-from torchrl.objectives.value.functional import td_lambda_return_estimate
 
 from opere_rl.keys import DONE, MC_RETURN, NEXT, REWARD, STATE_VALUE, TERMINATED
 from opere_rl.modules.value import eval_mode
@@ -217,11 +216,7 @@ class TD0ValueLoss(ValueLossBase):
         """
         keys = self.tensor_keys
         next_td = tensordict.get(NEXT)
-        if next_values is None:
-            with torch.no_grad(), eval_mode(self.value_network):
-                next_values = self._values(next_td)
-        else:
-            next_values = next_values.detach()
+        next_values = self._next_values(next_td, next_values)
         batch = (*tensordict.batch_size, next_values.shape[-2])
         done = next_td.get(keys.done)
         terminated = next_td.get(keys.terminated, default=done)
@@ -232,13 +227,20 @@ class TD0ValueLoss(ValueLossBase):
         with torch.no_grad():
             return self.value_estimator.value_estimate(estimator_input, next_value=next_values)
 
+    def _next_values(self, next_td: TensorDictBase, next_values: torch.Tensor | None) -> torch.Tensor:
+        """The members' V(s') ``[..., E, 1]``, detached: ``next_values`` where given, else the network on
+        ``next_td`` under ``no_grad`` in eval mode (its modes restored)."""
+        if next_values is not None:
+            return next_values.detach()
+        with torch.no_grad(), eval_mode(self.value_network):
+            return self._values(next_td)
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         targets = self.targets(tensordict)
         members = self._values(tensordict)
         loss = self._regression(members, targets, tensordict)
         return TensorDict(loss_value=loss, td_error=(targets - members.detach()).abs().mean())
-
 
 
 class TDLambdaValueLoss(TD0ValueLoss):
@@ -312,10 +314,7 @@ class TDLambdaValueLoss(TD0ValueLoss):
             raise ValueError("TD(λ) needs a time dimension: a batch [*B, T] of consecutive steps")
         keys = self.tensor_keys
         next_td = tensordict.get(NEXT)
-        if next_values is None:
-            with torch.no_grad(), eval_mode(self.value_network):
-                next_values = self._values(next_td)
-        next_values = next_values.detach().transpose(-2, -3)  # [*B, E, T, 1]: time last among the batch dims
+        next_values = self._next_values(next_td, next_values).transpose(-2, -3)  # [*B, E, T, 1]: time last among the batch dims
         *outer, members, steps, _ = next_values.shape
         done = next_td.get(keys.done)
         terminated = next_td.get(keys.terminated, default=done)
