@@ -189,6 +189,7 @@ def train_offline(
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
     progress: bool = True,
     desc: str = "train",
+    calibrate_each_epoch: bool = False,
 ) -> list[dict[str, float]]:
     """Minimise the sum of ``loss(batch)``'s ``loss_*`` entries with Adam.
 
@@ -207,6 +208,12 @@ def train_offline(
             ``torch.distributed`` every rank must decide alike).
         progress: show a progress bar over the batches.
         desc: the progress bar's label.
+        calibrate_each_epoch: with ``training.precise_bn``, re-estimate the BatchNorm statistics over
+            ``data`` at the end of every epoch, before ``on_epoch``, so that a network evaluated there
+            (early stopping) is the one eval mode will use; with the default, only after the last epoch.
+            The running statistics of a few hundred batches at MobileNetV3's BatchNorm momentum (0.01)
+            are still mostly their initial values: evaluated with them, the image network's output is
+            nearly constant.
 
     Returns:
         per epoch, the mean of each scalar entry of the loss's output. The loss and its
@@ -223,6 +230,7 @@ def train_offline(
     generator = torch.Generator().manual_seed(int(seed))
     per_epoch = batches_per_epoch(n // world, batch_size)
     history: list[dict[str, float]] = []
+    calibrated = False  # whether the last epoch run ended with a precise-BN pass
     set_mode(loss, True)
     model = DistributedDataParallel(loss) if world > 1 else loss
     with tqdm(total=training.epochs * per_epoch, desc=desc, unit="batch", disable=not progress or rank > 0, leave=False) as bar:
@@ -246,9 +254,13 @@ def train_offline(
                 bar.update()
                 bar.set_postfix_str(f"epoch {epoch + 1} loss {float(total.detach()):.3g}")
             history.append({k: v / per_epoch for k, v in sums.items()})
+            calibrated = calibrate_each_epoch and training.precise_bn
+            if calibrated:
+                _recalibrate_loss(loss, data, training.precise_bn_batch_size, seed)
+                set_mode(loss, True)
             if on_epoch is not None and on_epoch(epoch, history[-1]) is True:
                 break
-    if training.precise_bn:
+    if training.precise_bn and not calibrated:
         _recalibrate_loss(loss, data, training.precise_bn_batch_size, seed)
     set_mode(loss, False)
     return history

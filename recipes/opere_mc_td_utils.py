@@ -316,10 +316,10 @@ def train_mc(
 
     With ``validation`` data, early stopping on it: the ensemble's NRMSE against the validation
     episodes' MC returns is measured before training (epoch 0: for a finite-horizon value, its time
-    baseline alone) and after each epoch, and the weights of the best epoch are kept (their BatchNorm
-    statistics are the running ones of that epoch; the precise-BN pass at the end of training counts
-    only where the last epoch is the best); with ``patience``, training stops once that many epochs in a
-    row did not beat the best. Returns the NRMSE per epoch run, from 0 ([] without validation).
+    baseline alone) and after each epoch, with BatchNorm statistics re-estimated over the training data
+    first (precise BN, as eval mode will use them), and the weights of the best epoch are kept; with
+    ``patience``, training stops once that many epochs in a row did not beat the best. Returns the NRMSE
+    per epoch run, from 0 ([] without validation).
     """
     fit_output_units(value, data)
     scores: list[float] = []
@@ -340,8 +340,9 @@ def train_mc(
 
     if validation is not None:
         score(0)
-    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"])
-    if best and best["epoch"] != training.epochs:  # also where training stopped early: the precise-BN pass ran on a later epoch
+    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"],
+                  calibrate_each_epoch=validation is not None)
+    if best:
         value.load_state_dict(best["state"])
     value.eval()
     return scores

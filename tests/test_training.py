@@ -3,6 +3,8 @@ drops one-step batches; OutputScale and the per-candidate networks."""
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -10,7 +12,7 @@ from torch import nn
 
 from opere_rl.modules import CandidateScoreNet, DualEncoderValueNet, MinEnsembleValue, OutputScale, set_output_scale, squash_features
 from opere_rl.objectives import MCValueLoss
-from opere_rl.training import OfflineTraining, batches_per_epoch, train_offline
+from opere_rl.training import OfflineTraining, batches_per_epoch, recalibrate_batchnorm, train_offline
 
 
 def regression_data(n: int = 256) -> tuple[TensorDict, torch.Tensor]:
@@ -80,3 +82,42 @@ def test_candidate_scores_are_the_head_on_state_and_candidate_features() -> None
     torch.testing.assert_close(squash_features(torch.tensor([-(torch.e - 1), 0.0, torch.e**2 - 1])), torch.tensor([-1.0, 0.0, 2.0]))
     only_candidates = CandidateScoreNet(hidden=8, inputs=())
     assert only_candidates(candidates).shape == (2, 5)
+
+
+def image_regression_data(n: int = 64) -> TensorDict:
+    """uint8 camera and map images [n, 3, 32, 32]; the return is the camera image's mean brightness."""
+    g = torch.Generator().manual_seed(0)
+    pixels = torch.randint(0, 256, (n, 3, 32, 32), generator=g, dtype=torch.uint8)
+    map_image = torch.randint(0, 256, (n, 3, 32, 32), generator=g, dtype=torch.uint8)
+    mc_return = pixels.float().mean(dim=(1, 2, 3))[:, None] / 10
+    return TensorDict(pixels=pixels, map_image=map_image, mc_return=mc_return, batch_size=[n])
+
+
+def batchnorm_stats(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items() if "running_" in k}
+
+
+@pytest.mark.parametrize("calibrate", [True, False])
+def test_on_epoch_sees_the_batchnorm_statistics_eval_mode_will_use(one_torch_thread, calibrate: bool) -> None:
+    """With ``calibrate_each_epoch``, every epoch ends with the precise-BN pass, so the network that
+    ``on_epoch`` evaluates (early stopping) is the one eval mode uses: its statistics are a fresh
+    re-estimation's (recalibrate_batchnorm run again on a copy changes nothing) and the last epoch's are
+    the final ones. Without it, ``on_epoch`` sees MobileNetV3's momentum-0.01 running statistics, far from
+    the ones the final pass computes."""
+    data = image_regression_data()
+    value = MinEnsembleValue(DualEncoderValueNet(hidden=8), num_members=2, seed=0)
+    seen: list[dict[str, torch.Tensor]] = []
+    budget = OfflineTraining(epochs=2, batch_size=16, lr=1e-3, precise_bn_batch_size=32)
+    train_offline(MCValueLoss(value), data, budget, seed=0, progress=False, calibrate_each_epoch=calibrate,
+                  on_epoch=lambda epoch, metrics: seen.append(batchnorm_stats(value)))
+    final = batchnorm_stats(value)
+    assert len(seen) == 2 and final
+    again = copy.deepcopy(value)
+    recalibrate_batchnorm(again, data, list(value.in_keys), batch_size=32, seed=0)
+    recomputed = batchnorm_stats(again)
+    gaps = [float((seen[-1][k] - recomputed[k]).abs().max()) for k in final]
+    if calibrate:
+        assert all(torch.equal(seen[-1][k], final[k]) for k in final)
+        assert max(gaps) < 1e-5
+    else:
+        assert max(gaps) > 0.1  # the running statistics the final pass replaced
