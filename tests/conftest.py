@@ -1,4 +1,5 @@
-"""Shared fixtures: the real data beside the checkout (``../shared/data``), one torch thread for small-tensor modules."""
+"""Shared fixtures: the real data beside the checkout (``../shared/data``), one torch thread for small-tensor modules;
+one torch thread per pytest-xdist worker (and its subprocesses)."""
 
 from __future__ import annotations
 
@@ -6,10 +7,19 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 from opere_rl.training import torch_threads
 
 SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist (``-n 2`` in pyproject.toml) two workers share the machine's cores: each runs
+    torch, and the programs its tests start, on one intra-op thread unless a test asks for more."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
