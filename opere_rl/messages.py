@@ -81,14 +81,33 @@ class Pose2D:
         """float32 [3]: x, y, yaw."""
         return np.array([self.x, self.y, self.yaw], dtype=np.float32)
 
+    def to_world(self, local_xy: np.ndarray) -> np.ndarray:
+        """float64 [..., 2]: points given in this pose's frame (x ahead, y left) [..., 2], in its parent frame.
+
+        Examples:
+            >>> Pose2D(0.0, 1.0, 2.0, np.pi / 2).to_world(np.array([[1.0, 0.0], [0.0, 1.0]])).round(6) + 0.0
+            array([[1., 3.],
+                   [0., 2.]])
+        """
+        xy = np.asarray(local_xy, dtype=np.float64)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.stack([self.x + c * xy[..., 0] - s * xy[..., 1], self.y + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+    def to_local(self, world_xy: np.ndarray) -> np.ndarray:
+        """float64 [..., 2]: parent-frame points [..., 2] in this pose's frame (x ahead, y left); :meth:`to_world`'s inverse."""
+        xy = np.asarray(world_xy, dtype=np.float64)
+        dx, dy = xy[..., 0] - self.x, xy[..., 1] - self.y
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
     def then(self, mount: tuple[float, float, float], child_frame_id: str) -> Pose2D:
         """The pose of a frame mounted at ``mount`` (x, y, yaw in this pose's child frame)."""
         x, y, yaw = mount
         if x == y == yaw == 0.0:
             return self
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
         heading = float(np.arctan2(np.sin(self.yaw + yaw), np.cos(self.yaw + yaw)))
-        return Pose2D(self.stamp, self.x + c * x - s * y, self.y + s * x + c * y, heading, self.frame_id, child_frame_id)
+        world_x, world_y = self.to_world(np.array([x, y]))
+        return Pose2D(self.stamp, float(world_x), float(world_y), heading, self.frame_id, child_frame_id)
 
 
 @dataclass(frozen=True)

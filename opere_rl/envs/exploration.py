@@ -183,7 +183,7 @@ class ExplorationEnv(gym.Env):
         if not 0 <= action < len(mask) or not mask[action]:
             raise ValueError(f"action {action} is not a valid candidate: valid ones are {np.flatnonzero(mask).tolist()}")
         pose = state["sensors"].pose
-        world_xy = _to_world(pose, observation[keys.CANDIDATES][:, :2])
+        world_xy = pose.to_world(observation[keys.CANDIDATES][:, :2])
         state["guard"].choose(world_xy[action], world_xy[mask])
         position, yaw, remaining_m, stuck = self._drive_toward(world_xy[action], pose)
         state["time"] += self.step_dt_s
@@ -321,7 +321,7 @@ class ExplorationEnv(gym.Env):
             observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK] = candidate_viewpoints(
                 sensors.mapper.grid, sensors.pose, wide, keep=guard.keeps, first=guard.continues_goal
             )
-        world_xy = _to_world(sensors.pose, observation[keys.CANDIDATES][:, :2])
+        world_xy = sensors.pose.to_world(observation[keys.CANDIDATES][:, :2])
         guard.flag_current(observation[keys.CANDIDATES], world_xy, observation[keys.CANDIDATE_MASK])
         return observation
 
@@ -416,9 +416,3 @@ class ExplorationEnv(gym.Env):
     def _copy_observation(self) -> dict[str, np.ndarray]:
         return {key: value.copy() for key, value in self._state["observation"].items()}
 
-
-def _to_world(pose: Pose2D, robot_xy: np.ndarray) -> np.ndarray:
-    """float [..., 2]: robot-frame points [..., 2] in the world frame."""
-    cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
-    x, y = robot_xy[..., 0], robot_xy[..., 1]
-    return np.stack([pose.x + cos * x - sin * y, pose.y + sin * x + cos * y], axis=-1)

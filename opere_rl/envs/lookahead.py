@@ -81,9 +81,7 @@ def candidate_poses(pose: Pose2D, candidates: np.ndarray) -> np.ndarray:
     [-π, π]; a candidate at the robot's position keeps ``pose.yaw``.
     """
     xy = np.asarray(candidates, dtype=np.float64).reshape(len(candidates), -1)[:, :2]
-    cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
-    x = pose.x + cos * xy[:, 0] - sin * xy[:, 1]
-    y = pose.y + sin * xy[:, 0] + cos * xy[:, 1]
+    x, y = pose.to_world(xy).T
     at_robot = np.hypot(xy[:, 0], xy[:, 1]) < AT_ROBOT_M
     yaw = np.where(at_robot, pose.yaw, wrap_angle(pose.yaw + np.arctan2(xy[:, 1], xy[:, 0])))
     return np.stack([x, y, yaw], axis=1)

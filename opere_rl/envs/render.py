@@ -125,9 +125,7 @@ def _wall_colours(world: World, pose: Pose2D, headings: np.ndarray, distance: np
 def _draw_objects(image: np.ndarray, pose: Pose2D, objects_xy: np.ndarray, depth: np.ndarray, camera: CameraModel) -> np.ndarray:
     """``image`` uint8 [H, W, 3] with upright boxes drawn for the objects in front of the camera, depth-tested per column."""
     size = camera.size
-    dx, dy = objects_xy[:, 0] - pose.x, objects_xy[:, 1] - pose.y
-    ahead = np.cos(pose.yaw) * dx + np.sin(pose.yaw) * dy
-    left = -np.sin(pose.yaw) * dx + np.cos(pose.yaw) * dy
+    ahead, left = pose.to_local(objects_xy).T
     columns = np.arange(size) + 0.5
     rows = (np.arange(size) + 0.5)[:, None]
     horizon = size / 2

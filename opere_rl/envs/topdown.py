@@ -41,8 +41,6 @@ def render_topdown(
 
     mark(objects_xy, _OBJECT, 3)
     mark(path_xy, _PATH, 1)
-    cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
-    valid = observation[keys.CANDIDATES][observation[keys.CANDIDATE_MASK], :2]
-    mark(np.stack([pose.x + cos * valid[:, 0] - sin * valid[:, 1], pose.y + sin * valid[:, 0] + cos * valid[:, 1]], 1), _CANDIDATE, 2)
+    mark(pose.to_world(observation[keys.CANDIDATES][observation[keys.CANDIDATE_MASK], :2]), _CANDIDATE, 2)
     mark(np.array([[pose.x, pose.y]]), _ROBOT, 4)
     return np.ascontiguousarray(image[::-1])

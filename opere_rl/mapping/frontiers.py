@@ -224,9 +224,7 @@ def candidate_viewpoints(
     if keep is not None:
         kept = keep(wx, wy)
         vrows, vcols, sizes, wx, wy = vrows[kept], vcols[kept], sizes[kept], wx[kept], wy[kept]
-    dx, dy = wx - pose.x, wy - pose.y
-    cos, sin = np.cos(pose.yaw), np.sin(pose.yaw)
-    fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
+    fx, fy = pose.to_local(np.stack([wx, wy], axis=-1)).T
     distance = np.hypot(fx, fy)
     pinned = first(wx, wy) if first is not None else np.zeros(len(wx), dtype=bool)
     chosen = np.lexsort((distance, -sizes, ~pinned))[:k]
