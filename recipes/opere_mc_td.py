@@ -33,12 +33,12 @@ from opere_mc_td_utils import (
     budget, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
     exploration_fraction, fqe_loss, frontier_scorer, kth_plan, load, load_checkpoint, nearest_scorer,
     online_predictions, online_settings, pick_online_setting, predictor_scorer, q_scorer, q_state_values,
-    regret_picks, replay_states, save_atomic, set_progress, split_by_episode, stage_seed, target_scale,
+    regret_picks, replay_states, save_atomic, set_progress, stage_seed, target_scale,
     train_dice, train_fqe, train_is, train_mc, with_target_probs, world_seeds,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
-from opere_rl.data import load_dataset, with_time_left
+from opere_rl.data import episodes_of, load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
 from opere_rl.envs.simulate import episode_seed, simulate_dataset
 from opere_rl.envs.value_planning import value_scorer
@@ -207,7 +207,7 @@ class Run:
         with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
         ``online.min_gain``, :func:`opere_mc_td_utils.pick_online_setting`), with each setting's NRMSE and mean shift (the
         mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
-        episodes, truth = split_by_episode(validation), validation.get(keys.MC_RETURN)[:, 0]
+        episodes, truth = episodes_of(validation), validation.get(keys.MC_RETURN)[:, 0]
         offline = ensemble_predictions(models["Ours"], validation)["value"]
         scores, shifts, settings = {}, {}, online_settings(self.cfg.online)
         with torch_threads(1):
@@ -309,7 +309,7 @@ class Run:
             return {}
         tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
         online = tuned["online"]
-        episodes = split_by_episode(sets["test"])
+        episodes = episodes_of(sets["test"])
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
         predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, online)))
         results = {
@@ -320,7 +320,7 @@ class Run:
             "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], online))),
         }
         if "kth" in sets:
-            kth_episodes = split_by_episode(sets["kth"])
+            kth_episodes = episodes_of(sets["kth"])
             results["kth_plan"] = Path(self.kth_plan).parent.name
             results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
                 "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], online)))

@@ -453,12 +453,6 @@ def concat_datasets(parts: list[TensorDictBase]) -> TensorDict:
     return torch.cat(renumbered)
 
 
-def split_by_episode(data: TensorDictBase) -> list[TensorDictBase]:
-    """The episodes of flat ``data`` [N] (contiguous), in order, in memory."""
-    _, counts = torch.unique_consecutive(data.get(keys.EPISODE)[:].as_subclass(torch.Tensor), return_counts=True)
-    bounds = [0, *torch.cumsum(counts, 0).tolist()]
-    return [data[a:b].clone() for a, b in zip(bounds[:-1], bounds[1:])]
-
 
 # ---- decisions: candidate scores ---------------------------------------------------------------
 def q_scorer(loss: FQELoss | DICELoss) -> Scorer:

@@ -20,6 +20,7 @@ from opere_rl import keys
 from opere_rl.data import (
     build_dataset,
     episode_ids,
+    episodes_of,
     load_dataset,
     read_meta,
     select_episodes,
@@ -233,6 +234,19 @@ def test_episode_ids_and_select(dataset_path: Path, trajectories: list[TensorDic
     assert_same_rows(chosen.exclude(keys.MC_RETURN), want)
     with pytest.raises(ValueError, match=r"episodes not in the data: \[42\]"):
         select_episodes(rb, [1, 42])
+
+
+def test_episodes_of_gives_each_episode_whole_in_order(dataset_path: Path, trajectories: list[TensorDict]) -> None:
+    episodes = episodes_of(load_dataset(dataset_path).storage[:])
+    data = torch.cat(trajectories)
+    assert len(episodes) == 12
+    for number, episode in enumerate(episodes):
+        assert_same_rows(episode.exclude(keys.MC_RETURN), data[data.get(keys.EPISODE) == number])
+    interleaved = data[torch.tensor([0, int((data.get(keys.EPISODE) == 0).sum()), 1])]
+    with pytest.raises(OpereError, match="contiguous"):
+        episodes_of(interleaved)
+    with pytest.raises(OpereError, match="contiguous"):
+        split_episodes(interleaved)
 
 
 @pytest.mark.parametrize("fractions", [(0.8, 0.2), (0.5, 0.25, 0.25), (1.0,)])

@@ -4,6 +4,7 @@ and reading their rows without keeping them mapped, and the time left in a missi
 from opere_rl.data.dataset import (
     build_dataset,
     episode_ids,
+    episodes_of,
     load_dataset,
     read_meta,
     select_episodes,
@@ -17,6 +18,7 @@ from opere_rl.data.rows import gather_rows
 __all__ = [
     "build_dataset",
     "episode_ids",
+    "episodes_of",
     "gather_rows",
     "load_dataset",
     "read_meta",

@@ -44,6 +44,7 @@ from torchrl.data.replay_buffers import (
 )
 from tqdm import tqdm
 
+from opere_rl.data.episodes import episode_lengths, step_in_episode
 from opere_rl.errors import OpereError
 from opere_rl.keys import DONE, EPISODE, MC_RETURN, NEXT, REWARD, STEP
 from opere_rl.rewards import mc_returns
@@ -196,7 +197,7 @@ def split_episodes(
     """
     if any(f < 0 for f in fractions) or abs(sum(fractions) - 1.0) > 1e-6:
         raise ValueError(f"fractions must be non-negative and sum to 1, got {fractions}")
-    _, lengths = torch.unique_consecutive(_episode_column(data), return_counts=True)
+    lengths = episode_lengths(_episode_column(data))
     num_episodes = len(lengths)
     bounds = torch.tensor([0.0, *torch.tensor(fractions, dtype=torch.float64).cumsum(0).tolist()])
     bounds = (bounds * num_episodes).round().long().clamp(max=num_episodes)
@@ -207,6 +208,16 @@ def split_episodes(
         part_of_episode[order[start:stop]] = part
     part_of_step = part_of_episode.repeat_interleave(lengths)
     return [torch.nonzero(part_of_step == part).squeeze(1) for part in range(len(fractions))]
+
+
+def episodes_of(data: TensorDictBase) -> list[TensorDictBase]:
+    """The episodes of flat steps ``data`` [N] (contiguous episodes), each [T_e] in memory, in storage order.
+
+    Raises:
+        OpereError: if an episode's steps are not contiguous.
+    """
+    bounds = [0, *episode_lengths(_episode_column(data)).cumsum(0).tolist()]
+    return [data[start:stop].clone() for start, stop in zip(bounds[:-1], bounds[1:])]
 
 
 def select_episodes(data: TensorDictBase | ReplayBuffer, ids: torch.Tensor | Iterable[int]) -> TensorDictBase:
@@ -385,8 +396,7 @@ def _check_episodes(data: TensorDictBase, where: str, path: Path) -> list[int]:
             "(its rows are interleaved with another episode's)",
             path,
         )
-    starts = lengths.cumsum(0) - lengths
-    expected_step = torch.arange(len(episode)) - starts.repeat_interleave(lengths)
+    expected_step = step_in_episode(lengths)
     wrong = torch.nonzero(step != expected_step)
     if len(wrong):
         row = int(wrong[0])
@@ -396,7 +406,7 @@ def _check_episodes(data: TensorDictBase, where: str, path: Path) -> list[int]:
             path,
         )
     is_last = torch.zeros_like(done)
-    is_last[starts + lengths - 1] = True
+    is_last[lengths.cumsum(0) - 1] = True
     wrong = torch.nonzero(done != is_last)
     if len(wrong):
         row = int(wrong[0])
