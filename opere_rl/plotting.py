@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from opere_rl.atomic import atomic_file
+
 #: One colour per method, the same in every figure.
 METHOD_COLOURS = {
     "true": "black",
@@ -53,10 +55,8 @@ def _pyplot():
 
 
 def _save(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight")
 
 
 def value_figure(traces: Mapping[str, ValueTrace], path: str | os.PathLike) -> Path:

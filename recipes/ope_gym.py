@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import ope_gym_utils as U  # noqa: E402
 
+from opere_rl.atomic import write_atomic  # noqa: E402
 from opere_rl.ope import plot_selection, select  # noqa: E402
 
 
@@ -56,12 +57,6 @@ def metric_table(selection) -> list[str]:
         cells = [f"{m.value:.3f} [{m.ci_low:.3f}, {m.ci_high:.3f}]" if math.isfinite(m.value) else "n/a" for m in metrics.values()]
         rows.append(f"| {method} | " + " | ".join(cells) + " |")
     return rows
-
-
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 @hydra.main(config_path=".", config_name="ope_gym", version_base=None)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from opere_rl.atomic import write_atomic
 from opere_rl.metrics import bootstrap_interval, nrmse, r2_score
 from opere_rl.plotting import ValueTrace, coverage_figure, value_figure
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
@@ -330,16 +330,10 @@ def markdown(results: dict[str, Any], raw: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_report(results: dict[str, Any], raw: dict[str, list[dict]], folder: Path) -> str:
     """results.json and results.md into ``folder``; returns the Markdown."""
     folder.mkdir(parents=True, exist_ok=True)
-    _write_text(folder / "results.json", json.dumps(results, indent=1))
+    write_atomic(folder / "results.json", json.dumps(results, indent=1))
     text = markdown(results, raw)
-    _write_text(folder / "results.md", text)
+    write_atomic(folder / "results.md", text)
     return text

@@ -22,6 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows
 from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
@@ -92,16 +93,9 @@ def save_atomic(obj: Any, path: Path) -> None:
         buffer = io.BytesIO()
         torch.save(_encode(obj, "output"), buffer)
         data = buffer.getvalue()
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
+        write_atomic(path, data, sync=True)
     except OSError as error:
-        tmp.unlink(missing_ok=True)
         raise OpereError(f"cannot write the stage output: {error.strerror or error}", path) from error
 
 

@@ -70,6 +70,7 @@ from tqdm.auto import tqdm
 
 from opere_rl import keys
 from opere_rl.argtypes import discount, positive_float, positive_int
+from opere_rl.atomic import atomic_folder
 from opere_rl.errors import run_command
 from opere_rl.io.mcap_annotate import copy_with_json_channel
 from opere_rl.io.trajectories import ReadReport
@@ -93,7 +94,6 @@ from real_logs_utils import (
     held_out_count,
     offline_predictions,
     online_predictions,
-    output_folder,
     plot_values,
     prediction_rows,
     read_episodes,
@@ -303,7 +303,7 @@ def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = 
     """The whole recipe, its outputs written to ``out``; returns what ``results.json`` holds."""
     start = time.perf_counter()
     logs = check_logs(config.logs or default_logs())
-    with torch_threads(config.threads), output_folder(out, overwrite) as work:
+    with torch_threads(config.threads), atomic_folder(out, overwrite=overwrite) as work:
         with tempfile.TemporaryDirectory(prefix=".sources.", dir=work) as sources:  # CARMEN logs as MCAP
             data = load_logs(config, logs, Path(sources), progress)
             read = time.perf_counter()

@@ -9,12 +9,9 @@ Every episode here is a flat TensorDict ``[T]`` in the key contract
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import shutil
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -265,27 +262,6 @@ def scores(pred: torch.Tensor, true: torch.Tensor) -> dict[str, float | None]:
 # Outputs
 
 
-@contextlib.contextmanager
-def output_folder(out: Path, overwrite: bool) -> Iterator[Path]:
-    """A temporary folder beside ``out``, moved to ``out`` when the block completes, deleted otherwise.
-
-    Raises:
-        OpereError: ``out`` exists (and ``overwrite`` is not set, or it is not a folder).
-    """
-    if out.exists() and not (overwrite and out.is_dir()):
-        raise OpereError("already exists" + ("" if out.is_dir() else " and is not a folder") + " (--overwrite replaces a folder)", out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    try:
-        yield work
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(work, 0o777 & ~umask)  # mkdtemp's folder is private; the output gets a new folder's mode
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(work, out)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 def value_records(

@@ -3,10 +3,7 @@ offline dataset exactly as a real log is (``opere-rl simulate`` and the recipes)
 
 from __future__ import annotations
 
-import os
 import pickle
-import shutil
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from os import PathLike
@@ -15,12 +12,12 @@ from pathlib import Path
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from opere_rl.atomic import atomic_folder
 from opere_rl.data import build_dataset
 from opere_rl.envs.exploration import ExplorationEnv
 from opere_rl.envs.policies import BehaviourPolicy, CandidatePolicy
 from opere_rl.envs.rollout import candidate_policy, run_episode
 from opere_rl.envs.workers import map_tasks
-from opere_rl.errors import OpereError
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import McapSensorWriter
 
@@ -92,13 +89,9 @@ def simulate_dataset(
     if episodes < 1 or processes < 1:
         raise ValueError(f"episodes and processes must be >= 1, got {episodes} and {processes}")
     out = Path(out).absolute()
-    if out.exists() and not overwrite:
-        raise OpereError("already exists (pass --overwrite to replace it)", out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".simulating", dir=out.parent))
-    try:
+    names, returns = [], []
+    with atomic_folder(out, overwrite=overwrite, suffix=".simulating") as work:
         (work / "logs").mkdir()
-        names, returns = [], []
         args = (pickle.dumps(env), pickle.dumps(policy), int(seed), work / "logs")
 
         def read_back() -> Iterator[TensorDictBase]:
@@ -113,9 +106,4 @@ def simulate_dataset(
         buffer = build_dataset(read_back(), work / "dataset", gamma=gamma)
         steps = len(buffer)
         del buffer
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(work, out)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     return Simulation(tuple(out / "logs" / n for n in names), out / "dataset", steps, tuple(returns))

@@ -41,6 +41,7 @@ from scipy.stats import spearmanr
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
+from opere_rl.atomic import atomic_file
 from opere_rl.ope.bootstrap import percentile_interval
 from opere_rl.ope.estimate import OPEResult, estimate
 
@@ -194,8 +195,7 @@ def plot_selection(selection: Selection, path: str | Path) -> Path:
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
-    tmp.replace(path)
     return path
