@@ -42,6 +42,7 @@ from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
 from opere_rl.metrics import nrmse, path_reversals, path_revisits
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
+from opere_rl.seeding import seeded
 from opere_rl.training import OfflineTraining, module_device, train_offline
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
@@ -222,8 +223,7 @@ def fit_output_units(value: torch.nn.Module, data: TensorDictBase, target_key: s
 
 def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True, scale: tuple[float, float] | None = None):
     """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits), outputs in ``scale`` units."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with seeded(seed):
         module = candidate_score_module(
             out_key, inputs=IMAGE_KEYS if images else (), hidden=model_cfg.hidden, pretrained=model_cfg.pretrained
         )

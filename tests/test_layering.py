@@ -120,7 +120,7 @@ def test_no_new_import_cycle_between_modules_or_folders() -> None:
 #: folder) and the rank of its layer. The longest matching prefix decides; every module must match one.
 LAYERS: dict[str, int] = {
     "opere_rl.keys": 0, "opere_rl.errors": 0, "opere_rl.argtypes": 0, "opere_rl.messages": 0,
-    "opere_rl.rewards": 1, "opere_rl.metrics": 1, "opere_rl.atomic": 1,
+    "opere_rl.rewards": 1, "opere_rl.metrics": 1, "opere_rl.atomic": 1, "opere_rl.seeding": 1,
     "opere_rl.mapping": 2, "opere_rl.io": 2,  # beside each other: neither imports the other
     "opere_rl.io.trajectories": 3, "opere_rl.io.logs": 3,  # sensor stream -> steps, over mapping and the readers
     "opere_rl.io.trajectory_options": 3, "opere_rl.io.sensor_state": 3,  # split out of trajectories, over mapping

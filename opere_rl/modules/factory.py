@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
-
 from opere_rl.keys import MAP_IMAGE, PIXELS, TIME_LEFT
 from opere_rl.modules.encoders import Pretrained
 from opere_rl.modules.horizon import FiniteHorizonValueNet
 from opere_rl.modules.value import DualEncoderValueNet, MinEnsembleValue
+from opere_rl.seeding import seeded
 
 
 def make_value_ensemble(
@@ -30,8 +29,7 @@ def make_value_ensemble(
     Writes ``state_value`` [..., 1] and ``state_value_members`` [..., E, 1].
     """
     image_keys = tuple(image_keys)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with seeded(seed):
         if horizon is None:
             return MinEnsembleValue(
                 lambda: DualEncoderValueNet(hidden=hidden, pretrained=pretrained, inputs=image_keys),

@@ -22,6 +22,7 @@ from torch import nn
 from opere_rl.errors import OpereError
 from opere_rl.keys import MAP_IMAGE, PIXELS, STATE_VALUE
 from opere_rl.modules.encoders import Pretrained, build_encoder
+from opere_rl.seeding import seeded
 
 
 @contextmanager
@@ -275,8 +276,7 @@ class MinEnsembleValue(TensorDictModuleBase):
         members = []
         for i in range(n):
             copy_i = copy.deepcopy(member)
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed + i)
+            with seeded(seed + i):
                 _reinitialise(copy_i)
             members.append(copy_i)
         return members

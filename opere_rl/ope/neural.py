@@ -24,6 +24,7 @@ from opere_rl.objectives.dice import DICE_VARIANTS, DICELoss
 from opere_rl.objectives.fqe import FQELoss
 from opere_rl.data.episodes import episode_of_step, step_in_episode
 from opere_rl.ope.keys import OPEKeys
+from opere_rl.seeding import seeded
 
 
 @dataclass(frozen=True)
@@ -115,8 +116,7 @@ def _train(loss: nn.Module, steps: TensorDict, training: NeuralTraining, generat
 def fit_fqe(steps: TensorDict, encoder: _Encoder, gamma: float, training: NeuralTraining, seed: int):
     """A Q function (observation [M, ...], action [M]) -> Q [M], trained with :class:`~opere_rl.objectives.FQELoss`."""
     n_actions = steps.get(TARGET_ACTION_PROBS).shape[-1]
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with seeded(seed):
         net = _mlp(steps.get("observation").shape[-1], n_actions, training.hidden)
     q_network = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
     loss = FQELoss(q_network, gamma=gamma, hard_update_period=training.target_update_period)
@@ -138,8 +138,7 @@ def dice_estimator(
     """
     n_actions = steps.get(TARGET_ACTION_PROBS).shape[-1]
     features = steps.get("observation").shape[-1]
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with seeded(seed):
         nu = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=["observation"], out_keys=["nu"])
         zeta = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=["observation"], out_keys=["zeta"])
     loss = DICELoss(nu, zeta, gamma=gamma, **DICE_VARIANTS[method])
