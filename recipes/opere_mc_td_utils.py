@@ -419,18 +419,18 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
     """
     wanted = {(p["episode"], p["step"]): i for i, p in enumerate(points)}
     values, members, picks = [], [], [None] * len(points)
-    total = sum(e.shape[0] for e in episodes)
-    with progress_bar(total=total, desc=desc, unit="step") as bar:
+    with progress_bar(total=sum(e.shape[0] for e in episodes), desc=desc, unit="step") as bar:
         for index, episode in enumerate(episodes):
-            adapter.reset()
-            for t in range(episode.shape[0]):
+            def before_step(t: int) -> None:
                 if (index, t) in wanted:
                     i = wanted[index, t]
                     picks[i] = regret_picks([points[i]], value_scorer(adapter.module, stride_m))[0]
-                values.append(adapter.step(episode[t : t + 1]).cpu())
-                members.append(adapter.last_members.cpu())
                 bar.update()
-    return {"value": torch.stack(values), "members": torch.stack(members), "picks": picks}
+
+            episode_values, episode_members = adapter.predict_episode(episode, before_step)
+            values.append(episode_values)
+            members.append(episode_members)
+    return {"value": torch.cat(values), "members": torch.cat(members), "picks": picks}
 
 
 def concat_datasets(parts: list[TensorDictBase]) -> TensorDict:

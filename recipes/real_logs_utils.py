@@ -32,7 +32,6 @@ from opere_rl.io.trajectories import ReadReport
 from opere_rl.metrics import nrmse, r2_score
 from opere_rl.modules import MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
-from opere_rl.online.streams import trajectory_transitions
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 from opere_rl.rewards import mc_returns
 
@@ -232,14 +231,8 @@ def td_inputs(episode: TensorDictBase, in_keys: Sequence[str]) -> TensorDictBase
 def online_predictions(adapter: OnlineTDAdapter, episode: TensorDictBase, bar: tqdm) -> Predictions:
     """V(s_t) of each step of ``episode`` under θ' just before its TD(0) update, from the offline weights
     (``adapter.reset()`` first: each held-out episode is a new run)."""
-    adapter.reset()
-    values, members = [], []
-    for transition in trajectory_transitions(td_inputs(episode, adapter.module.in_keys)):
-        values.append(adapter.step(transition))
-        members.append(adapter.last_members.clone())
-        bar.update()
-    members = torch.stack(members)
-    return Predictions(torch.stack(values), members, members.std(dim=-1, correction=0))
+    values, members = adapter.predict_episode(td_inputs(episode, adapter.module.in_keys), lambda t: bar.update())
+    return Predictions(values, members, members.std(dim=-1, correction=0))
 
 
 def baseline_inputs(episode: TensorDictBase) -> TensorDictBase:

@@ -359,3 +359,23 @@ def test_windowed_adapter_runs_the_default_ensemble_and_checks_its_arguments(def
         OnlineTDAdapter(default_offline, lmbda=0.5)
     with pytest.raises(ValueError, match="fused=True needs window=1"):
         OnlineTDAdapter(default_offline, window=2, fused=True)
+
+
+def test_predict_episode_is_reset_then_step_by_step_and_calls_back_before_each_step() -> None:
+    """predict_episode equals a hand-run reset + step loop on the same adapter, even after an earlier
+    episode moved θ' (each episode starts from the offline weights), and calls ``before_step(t)`` for each t
+    before step t's prediction."""
+    steps = torch.stack(chain(5))
+    adapter = OnlineTDAdapter(tabular(5), lr=0.1, gamma=1.0)
+    adapter.run(chain(5), progress=False)  # θ' has moved away from the offline weights
+    seen: list[tuple[int, torch.Tensor]] = []
+    values, members = adapter.predict_episode(steps, lambda t: seen.append((t, adapter.predict(steps[t : t + 1]).reshape(()))))
+    by_hand = OnlineTDAdapter(tabular(5), lr=0.1, gamma=1.0)
+    expected, expected_members = [], []
+    for t in range(5):
+        expected.append(by_hand.step(steps[t : t + 1]))
+        expected_members.append(by_hand.last_members)
+    assert torch.equal(values, torch.stack(expected)) and torch.equal(members, torch.stack(expected_members))
+    assert values.shape == (5,) and members.shape == (5, 2)
+    assert [t for t, _ in seen] == list(range(5))
+    torch.testing.assert_close(torch.stack([v for _, v in seen]), values)  # θ' as step t then predicts with it

@@ -390,6 +390,25 @@ class OnlineTDAdapter:
             return self._last_good_prediction
         return torch.tensor((self.band.low + self.band.high) / 2 if self.band is not None else float("nan"), dtype=torch.float32)
 
+    def predict_episode(
+        self, episode: TensorDictBase, before_step: Callable[[int], None] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Algorithm 2 over one episode ``episode`` [T] (steps in time order), from the offline weights
+        (:meth:`reset` first: each episode is a new run): V(s_t) under θ' adapted on the steps before t, then
+        its update on step t. ``before_step(t)`` is called before step t (to look at ``module`` then).
+
+        Returns:
+            the served predictions float32 [T] and every member's prediction [T, E].
+        """
+        self.reset()
+        values, members = [], []
+        for t in range(episode.shape[0]):
+            if before_step is not None:
+                before_step(t)
+            values.append(self.step(episode[t : t + 1]).cpu())
+            members.append(self.last_members.cpu())
+        return torch.stack(values), torch.stack(members)
+
     def run(self, stream: Iterable[TensorDictBase], progress: bool = True) -> torch.Tensor:
         """:meth:`step` over a TensorDict ``[T]`` (row by row) or any iterator of transitions: predictions ``[T]``."""
         total = len(stream) if hasattr(stream, "__len__") else None
