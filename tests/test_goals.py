@@ -39,6 +39,7 @@ def test_a_goal_is_blacklisted_after_the_progress_timeout_and_not_one_cycle_befo
     pursue(guard, (10.0, 0.0), [(0.0, 2.0 * n)], [5.0], [100])
     np.testing.assert_array_equal(guard.blacklist, [[10.0, 0.0]])
     assert guard.goal is None and guard.timeouts == 1 and guard.stalls == 0
+    assert guard.given_up == {"reached": 0, "cannot_get_nearer": 0, "no_progress": 1, "stalled": 0}
 
 
 def test_getting_nearer_or_seeing_new_cells_is_progress():
@@ -60,6 +61,7 @@ def test_a_reached_goal_or_one_the_plan_gets_no_nearer_to_is_blacklisted_at_once
     guard.moved(np.array([0.0, 1.0]), 7.0, 11, cannot_get_nearer=True)
     np.testing.assert_array_equal(guard.blacklist, [[3.0, 0.0], [0.0, 8.0]])
     assert guard.timeouts == 0 and guard.goal is None
+    assert guard.given_up == {"reached": 1, "cannot_get_nearer": 1, "no_progress": 0, "stalled": 0}
 
 
 def test_offered_viewpoints_keep_clear_of_the_blacklist_and_of_visited_poses():
@@ -98,6 +100,7 @@ def test_a_robot_that_stays_put_without_seeing_anything_new_is_a_stall():
     guard.moved(np.array([0.0, 0.0]), 19.0, 100, cannot_get_nearer=False)
     assert guard.stalls == 1 and guard.goal is None
     np.testing.assert_array_equal(guard.blacklist, [[20.0, 0.0]])
+    assert guard.given_up["stalled"] == 1 and sum(guard.given_up.values()) == 1
     moving = GoalGuard()
     for i in range(3 * STALL_STEPS):  # still, but seeing new cells: no stall
         moving.moved(np.array([0.0, 0.0]), 5.0, 100 + i, cannot_get_nearer=False)
@@ -118,6 +121,8 @@ def test_the_nearest_frontier_planner_no_longer_stalls_in_the_corridor():
     assert truncated and info["lidar_coverage"] > 0.3
     assert longest <= 2 and info["stalls"] == 0
     assert {"stalls", "goal_switches", "progress_timeouts", "blacklisted"} <= set(info)
+    reasons = [info[f"blacklisted_{r}"] for r in ("reached", "cannot_get_nearer", "no_progress", "stalled")]
+    assert sum(reasons) == info["blacklisted"] and info["blacklisted_no_progress"] == info["progress_timeouts"]
 
 
 def test_the_env_never_offers_a_blacklisted_or_visited_viewpoint():

@@ -70,7 +70,8 @@ class ExplorationEnv(gym.Env):
     (fractions of the world's free cells reachable from the start),
     ``objects_found``, ``step``, ``time_s``, and the goal guards' counts so far
     (:mod:`opere_rl.envs.goals`): ``stalls``, ``goal_switches``,
-    ``progress_timeouts``, ``blacklisted``.
+    ``progress_timeouts``, ``blacklisted`` and, by reason, ``blacklisted_reached``,
+    ``blacklisted_cannot_get_nearer``, ``blacklisted_no_progress``, ``blacklisted_stalled``.
 
     The goal guards of a frontier explorer hold: a goal reached, not got
     nearer to within a progress timeout, or found unreachable is blacklisted
@@ -399,6 +400,7 @@ class ExplorationEnv(gym.Env):
             "goal_switches": state["guard"].switches,
             "progress_timeouts": state["guard"].timeouts,
             "blacklisted": len(state["guard"].blacklist),
+            **{f"blacklisted_{reason}": count for reason, count in state["guard"].given_up.items()},
         }
 
     def _reachable_cells_in(self, grid) -> np.ndarray:

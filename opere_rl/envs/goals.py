@@ -50,6 +50,10 @@ STALL_RADIUS_M = 0.75
 
 _CURRENT_GOAL = CANDIDATE_FEATURES.index("current_goal")
 
+#: Why a goal is blacklisted: the robot arrived within :data:`ARRIVAL_RADIUS_M`; the planner could take
+#: it no nearer (its path ends short and the robot is at that end); the progress timeout ran out; a stall.
+GIVE_UP_REASONS = ("reached", "cannot_get_nearer", "no_progress", "stalled")
+
 
 @dataclass
 class GoalRecord:
@@ -70,6 +74,7 @@ class GoalGuard:
         visited: float [V, 2] the poses the robot ended its cycles at.
         goal: the record of the goal being pursued, or None.
         stalls, switches, timeouts: counts so far this episode.
+        given_up: how many goals were blacklisted for each reason (:data:`GIVE_UP_REASONS`) this episode.
     """
 
     blacklist: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -79,6 +84,7 @@ class GoalGuard:
     switches: int = 0
     timeouts: int = 0
     recent: list[tuple[float, float, int]] = field(default_factory=list)  # (x, y, LiDAR cells) of the last cycles
+    given_up: dict[str, int] = field(default_factory=lambda: dict.fromkeys(GIVE_UP_REASONS, 0))
 
     def choose(self, goal_xy: np.ndarray, offered: np.ndarray) -> None:
         """The planner chose ``goal_xy`` [2] among the ``offered`` valid candidates [K', 2] (world frame)."""
@@ -101,7 +107,7 @@ class GoalGuard:
         if goal is None:
             return
         if _distance(position, goal.xy) <= ARRIVAL_RADIUS_M or cannot_get_nearer:
-            self._give_up()
+            self._give_up("reached" if _distance(position, goal.xy) <= ARRIVAL_RADIUS_M else "cannot_get_nearer")
             return
         nearer, goal.path_m = remaining_m < goal.path_m - PROGRESS_EPS_M, remaining_m
         if gained:
@@ -112,7 +118,7 @@ class GoalGuard:
         goal.stale += 1
         if goal.stale >= PROGRESS_TIMEOUT_STEPS:
             self.timeouts += 1
-            self._give_up()
+            self._give_up("no_progress")
 
     def keeps(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """bool [n]: which viewpoints (world x [n], y [n]) may be offered: none near a blacklisted goal or a visited pose."""
@@ -136,7 +142,8 @@ class GoalGuard:
         if distance[nearest] < GOAL_MATCH_RADIUS_M:
             candidates[nearest, _CURRENT_GOAL] = 1.0
 
-    def _give_up(self) -> None:
+    def _give_up(self, reason: str) -> None:
+        self.given_up[reason] += 1
         self.blacklist = np.vstack([self.blacklist, self.goal.xy[None]])
         self.goal = None
 
@@ -151,7 +158,7 @@ class GoalGuard:
             self.stalls += 1
             self.recent.clear()  # one stall per window of cycles
             if self.goal is not None:
-                self._give_up()
+                self._give_up("stalled")
 
 
 def _distance(a: np.ndarray, b: np.ndarray) -> float:
