@@ -12,8 +12,9 @@ from opere_rl.envs.goals import STALL_STEPS
 from tests.coverage_missions import POLICIES, all_missions, run_missions
 
 pytestmark = pytest.mark.slow
-#: Known to fail: nearest-frontier on the largest KTH plan (9,300 m² reachable) ends with no candidate left
-#: at 0.59 LiDAR coverage after 2,789 steps (12 stalls); measured 2026-12-17.
+#: Known to fail: nearest-frontier on the largest KTH plan (9,300 m² reachable) has 0.81 LiDAR coverage at the
+#: end of its 6,172-step budget (25 stalls; every goal given up is one the planner could get no nearer to);
+#: measured 2026-12-17, with the cell-by-cell replanning at shut doors (0.59 without it, no candidate left at step 2,789).
 KNOWN_SHORTFALL = ("50010535_PLAN1", "nearest")
 
 

@@ -207,14 +207,22 @@ class ExplorationEnv(gym.Env):
         state = self._state
         here = np.array([pose.x, pose.y])
         cached_goal, cached_path, cached_reaches = state["plan"]
+        margin = PLAN_MARGIN_M
         if cached_goal is not None and len(cached_path) and np.hypot(*(cached_goal - goal)) < SAME_GOAL_M:
             path, reaches = cached_path, cached_reaches
         else:
-            path, reaches, widen = self._plan(here, goal)
+            path, reaches, widen = self._plan(here, goal, margin)
             if widen and gap_to_goal(path, here, goal) > UNREACHABLE_RADIUS_M:
                 # The way round may leave the search box: look at the whole map.
-                path, reaches, _ = self._plan(here, goal, margin_m=float(max(self.world.size_m)))
+                margin = float(max(self.world.size_m))
+                path, reaches, _ = self._plan(here, goal, margin)
         stride = self.speed_mps * self.step_dt_s
+        if not reaches and np.hypot(*((path[-1] if len(path) else here) - here)) < stride:
+            # As near as the coarse grid lets the robot get; a door less than two coarse blocks wide once
+            # inflated is shut there: plan cell by cell before giving the goal up.
+            fine, fine_reaches, _ = self._plan(here, goal, margin, fine=True)
+            if gap_to_goal(fine, here, goal) < gap_to_goal(path, here, goal) - state["sensors"].mapper.grid.resolution:
+                path, reaches = fine, fine_reaches
         end = path[-1] if len(path) else here
         stuck = not reaches and np.hypot(*(end - here)) < stride  # this cycle ends as near as the known map allows
         state["path"] = path
@@ -326,7 +334,9 @@ class ExplorationEnv(gym.Env):
         guard.flag_current(observation[keys.CANDIDATES], world_xy, observation[keys.CANDIDATE_MASK])
         return observation
 
-    def _plan(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin_m: float = PLAN_MARGIN_M) -> tuple[np.ndarray, bool, bool]:
+    def _plan(
+        self, start_xy: np.ndarray, goal_xy: np.ndarray, margin_m: float = PLAN_MARGIN_M, *, fine: bool = False
+    ) -> tuple[np.ndarray, bool, bool]:
         """float [P, 2] waypoints toward the goal on the known map (empty: no move
         possible), whether they reach the goal itself, and whether a larger box
         might: the goal is traversable but not reached, and the start's free space
@@ -341,11 +351,12 @@ class ExplorationEnv(gym.Env):
         within the start-goal box grown by ``margin_m``; where the goal lies
         outside the start's connected free space (frontier cells hug walls and
         unknown space), the path leads to the reachable cell nearest to it.
+        With ``fine``, the grid is not coarsened (slower; passes doors the coarse grid shuts).
         """
         grid = self._state["sensors"].mapper.grid
         margin = margin_m + self.robot_radius_m
         low, high = np.minimum(start_xy, goal_xy) - margin, np.maximum(start_xy, goal_xy) + margin
-        factor = 2 if self._inflated.radius >= 2 else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
+        factor = 2 if self._inflated.radius >= 2 and not fine else 1  # a 1 m door inflated by 0.3 m still passes 2×2 blocks
         rows, cols = grid.window((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, float(np.max(high - low)) / 2)
         rows, cols = slice(rows.start - rows.start % factor, rows.stop), slice(cols.start - cols.start % factor, cols.stop)
         free = grid.log_odds[rows, cols] < grid.model.free_below
