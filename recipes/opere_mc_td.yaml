@@ -1,5 +1,6 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
-# The default is sized to finish in about 15 minutes on a 2-core CPU; `preset=paper` is the paper's scale.
+# The default takes 12-20 min per (environment, seed) run on a 2-core CPU, two runs at a time: about 80-100 min
+# for the four environments (the evaluation issue's budget is 15 min); `preset=paper` is the paper's scale.
 defaults:
   - _self_
   - preset: default
