@@ -447,7 +447,6 @@ def concat_datasets(parts: list[TensorDictBase]) -> TensorDict:
     return torch.cat(renumbered)
 
 
-
 # ---- decisions: candidate scores ---------------------------------------------------------------
 def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
     """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s."""

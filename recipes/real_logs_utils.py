@@ -255,8 +255,6 @@ def scores(pred: torch.Tensor, true: torch.Tensor) -> dict[str, float | None]:
 # Outputs
 
 
-
-
 def value_records(
     episodes: Sequence[TensorDictBase], online: Sequence[Predictions], offline: Sequence[Predictions]
 ) -> list[tuple[int, bytes]]:

@@ -217,14 +217,18 @@ class ExplorationEnv(gym.Env):
                 margin = float(max(self.world.size_m))
                 path, reaches, _ = self._plan(here, goal, margin)
         stride = self.speed_mps * self.step_dt_s
-        if not reaches and np.hypot(*((path[-1] if len(path) else here) - here)) < stride:
-            # As near as the coarse grid lets the robot get; a door less than two coarse blocks wide once
-            # inflated is shut there: plan cell by cell before giving the goal up.
+
+        def ends_here(path: np.ndarray, reaches: bool) -> bool:  # this cycle takes the robot as near as the plan allows
+            return not reaches and np.hypot(*((path[-1] if len(path) else here) - here)) < stride
+
+        stuck = ends_here(path, reaches)
+        if stuck:
+            # A door less than two coarse blocks wide once inflated is shut on the coarse grid: plan cell by
+            # cell before giving the goal up.
             fine, fine_reaches, _ = self._plan(here, goal, margin, fine=True)
             if gap_to_goal(fine, here, goal) < gap_to_goal(path, here, goal) - state["sensors"].mapper.grid.resolution:
                 path, reaches = fine, fine_reaches
-        end = path[-1] if len(path) else here
-        stuck = not reaches and np.hypot(*(end - here)) < stride  # this cycle ends as near as the known map allows
+                stuck = ends_here(path, reaches)
         state["path"] = path
         position, yaw, _ = follow_path(path, here, stride, yaw=pose.yaw)
         ahead = remaining_waypoints(path, here, stride)

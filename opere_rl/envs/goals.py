@@ -73,8 +73,9 @@ class GoalGuard:
         blacklist: float [B, 2] world (x, y) of the blacklisted goals, in the order blacklisted.
         visited: float [V, 2] the poses the robot ended its cycles at.
         goal: the record of the goal being pursued, or None.
-        stalls, switches, timeouts: counts so far this episode.
-        given_up: how many goals were blacklisted for each reason (:data:`GIVE_UP_REASONS`) this episode.
+        stalls, switches: counts so far this episode.
+        given_up: how many goals were blacklisted for each reason (:data:`GIVE_UP_REASONS`) this episode;
+            ``timeouts`` is its ``"no_progress"`` count.
     """
 
     blacklist: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -82,9 +83,13 @@ class GoalGuard:
     goal: GoalRecord | None = None
     stalls: int = 0
     switches: int = 0
-    timeouts: int = 0
     recent: list[tuple[float, float, int]] = field(default_factory=list)  # (x, y, LiDAR cells) of the last cycles
     given_up: dict[str, int] = field(default_factory=lambda: dict.fromkeys(GIVE_UP_REASONS, 0))
+
+    @property
+    def timeouts(self) -> int:
+        """Goals blacklisted by the progress timeout this episode."""
+        return self.given_up["no_progress"]
 
     def choose(self, goal_xy: np.ndarray, offered: np.ndarray) -> None:
         """The planner chose ``goal_xy`` [2] among the ``offered`` valid candidates [K', 2] (world frame)."""
@@ -106,8 +111,9 @@ class GoalGuard:
         goal = self.goal
         if goal is None:
             return
-        if _distance(position, goal.xy) <= ARRIVAL_RADIUS_M or cannot_get_nearer:
-            self._give_up("reached" if _distance(position, goal.xy) <= ARRIVAL_RADIUS_M else "cannot_get_nearer")
+        reached = _distance(position, goal.xy) <= ARRIVAL_RADIUS_M
+        if reached or cannot_get_nearer:
+            self._give_up("reached" if reached else "cannot_get_nearer")
             return
         nearer, goal.path_m = remaining_m < goal.path_m - PROGRESS_EPS_M, remaining_m
         if gained:
@@ -117,7 +123,6 @@ class GoalGuard:
             return
         goal.stale += 1
         if goal.stale >= PROGRESS_TIMEOUT_STEPS:
-            self.timeouts += 1
             self._give_up("no_progress")
 
     def keeps(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
