@@ -58,12 +58,49 @@ class LaserScan:
 class PointCloud:
     """A 3D LiDAR sweep (from ``sensor_msgs/msg/PointCloud2``): points float32 [N, 3]
     in the sensor frame, whose pose (x, y, yaw) in the robot's base frame is
-    ``mount`` (as :class:`LaserScan`'s)."""
+    ``mount`` (as :class:`LaserScan`'s).
+
+    ``no_return_azimuths`` float64 [M]: sensor-frame azimuths (rad) of rays
+    that came back with nothing (an organized cloud's NaN points, which carry
+    no position: see :meth:`from_organized`); empty for an unorganized cloud,
+    which carries no point for a ray without a return.
+    """
 
     stamp: float
     points: np.ndarray
     frame_id: str = "lidar"
     mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    no_return_azimuths: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @classmethod
+    def from_organized(cls, stamp: float, grid: np.ndarray, height_band: tuple[float, float], frame_id: str = "lidar") -> PointCloud:
+        """An organized sweep ``grid`` [rings, columns, 3] (a column: one azimuth, a NaN point: a ray
+        without a return) → its finite points with ``height_band[0] <= z <= height_band[1]`` and the
+        azimuths of the columns holding a no-return.
+
+        A column's azimuth is the circular mean of its finite points'; a column with none takes the
+        straight line through the others' (unwrapped) azimuths against column index, as a spinning
+        sensor sweeps its columns at an even pace. With fewer than two columns to fit it from, no
+        azimuth can be told and no no-return is kept.
+
+        Examples:
+            >>> azimuth = np.radians(45.0 * np.arange(8))  # one ring of 8 columns, 45° apart
+            >>> ring = np.stack([np.cos(azimuth), np.sin(azimuth), np.zeros(8)], -1)[None]
+            >>> ring[0, 3] = np.nan  # no return at 135°
+            >>> cloud = PointCloud.from_organized(0.0, ring, (-1.0, 1.0))
+            >>> len(cloud.points), np.degrees(cloud.no_return_azimuths).round(6)
+            (7, array([135.]))
+        """
+        grid = np.asarray(grid, dtype=np.float32)
+        if grid.ndim != 3 or grid.shape[-1] != 3:
+            raise ValueError(f"an organized cloud is [rings, columns, 3], got {grid.shape}")
+        finite = np.isfinite(grid).all(axis=-1)
+        flat, keep = grid.reshape(-1, 3), finite.reshape(-1)
+        in_band = keep & (flat[:, 2] >= height_band[0]) & (flat[:, 2] <= height_band[1])
+        no_return = ~finite.all(axis=0)
+        azimuths = _column_azimuths(grid, finite)
+        told = no_return & np.isfinite(azimuths)
+        return cls(stamp, flat[in_band], frame_id, no_return_azimuths=azimuths[told])
 
 
 @dataclass(frozen=True)
@@ -187,3 +224,29 @@ class OccupancyMap:
 
 SensorMessage = Union[LaserScan, PointCloud, Pose2D, CameraFrame, Detections, Decision, OccupancyMap]
 SensorStream = Iterator[SensorMessage]
+
+
+def _column_azimuths(grid: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """float64 [columns]: each column's azimuth in [-π, π] (see :meth:`PointCloud.from_organized`); NaN
+    throughout when fewer than two columns hold a finite point.
+
+    The sweep's step per column is the median wrapped difference between neighbouring observed columns
+    (over their index gap where no two are adjacent); a column without a finite point takes its nearest
+    observed column's azimuth plus that step times their index difference."""
+    x = np.where(finite, grid[..., 0], 0.0).astype(np.float64)
+    y = np.where(finite, grid[..., 1], 0.0).astype(np.float64)
+    norm = np.hypot(x, y)
+    scale = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
+    sum_x, sum_y = (x * scale).sum(axis=0), (y * scale).sum(axis=0)
+    seen = np.flatnonzero(np.hypot(sum_x, sum_y) > 1e-9)
+    if len(seen) < 2:
+        return np.full(grid.shape[1], np.nan)
+    observed = np.arctan2(sum_y[seen], sum_x[seen])
+    gaps = np.diff(seen)
+    steps = np.angle(np.exp(1j * np.diff(observed))) / gaps
+    step = float(np.median(steps[gaps == 1] if (gaps == 1).any() else steps))
+    columns = np.arange(grid.shape[1])
+    after = np.searchsorted(seen, columns).clip(1, len(seen) - 1)  # seen[after - 1] <= column <= seen[after], inside
+    nearest = np.where(columns - seen[after - 1] <= seen[after] - columns, after - 1, after)
+    azimuths = observed[nearest] + step * (columns - seen[nearest])
+    return np.angle(np.exp(1j * azimuths))

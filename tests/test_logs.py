@@ -114,6 +114,43 @@ def _write_subt_log(path, seconds: float = 6.0, hz: float = 10.0) -> None:
         writer.finish()
 
 
+def test_an_organized_pointcloud2_keeps_its_no_returns_by_column(tmp_path):
+    """An Ouster-style organized PointCloud2 (rings × columns, NaN for a ray without a return, padded
+    points), written by mcap_ros2's own encoder: the decoder keeps the finite points in the height band and
+    the azimuth of every column holding a NaN, each within float rounding of the sweep's."""
+    from mcap.reader import make_reader
+    from mcap_ros2.writer import Writer
+
+    from opere_rl.io.ros2_msgs import decode_point_cloud, definition
+
+    rings, columns = 4, 256
+    azimuth = 0.3 - 2 * np.pi * np.arange(columns) / columns  # clockwise, as Ouster's columns
+    distance = np.where(np.cos(azimuth) > 0.5, np.nan, 3.0)  # nothing within range ahead (±60°)
+    heights = np.array([-2.0, 0.0, 0.5, 3.0])  # two rings outside the height band (-1, 2)
+    grid = np.zeros((rings, columns, 4), np.float32)
+    grid[..., 0] = distance * np.cos(azimuth)
+    grid[..., 1] = distance * np.sin(azimuth)
+    grid[..., 2] = np.where(np.isnan(distance), np.nan, heights[:, None])
+    path = tmp_path / "ouster.mcap"
+    with open(path, "wb") as file:
+        writer = Writer(file)
+        schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", definition("sensor_msgs/msg/PointCloud2"))
+        writer.write_message(
+            "/ouster/points", schema,
+            {"header": {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "os_lidar"}, "height": rings, "width": columns,
+             "fields": [{"name": n, "offset": 4 * k, "datatype": 7, "count": 1} for k, n in enumerate("xyz")],
+             "is_bigendian": False, "point_step": 16, "row_step": 16 * columns, "data": grid.tobytes(), "is_dense": False},
+            log_time=10**9, publish_time=10**9,
+        )
+        writer.finish()
+    with open(path, "rb") as file:
+        (_, _, message), = make_reader(file).iter_messages()
+    _, cloud = decode_point_cloud(message.data, 1.0, (-1.0, 2.0))
+    open_columns = np.flatnonzero(np.isnan(distance))
+    assert len(cloud.points) == 2 * (columns - len(open_columns))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (cloud.no_return_azimuths - azimuth[open_columns]))), 0.0, atol=1e-5)
+
+
 def test_subt_style_log_with_pointcloud_tf_and_raw_images(tmp_path):
     path = tmp_path / "subt.mcap"
     _write_subt_log(path)

@@ -504,7 +504,9 @@ def _xyz_dtype(fields: dict[str, tuple[int, int]], point_step: int, big_endian: 
 
 def decode_point_cloud(data: bytes, stamp: float, height_band: tuple[float, float]) -> tuple[int, PointCloud]:
     """sensor_msgs/msg/PointCloud2 -> PointCloud float32 [N, 3]: the finite points with
-    ``height_band[0] <= z <= height_band[1]`` (metres, cloud frame)."""
+    ``height_band[0] <= z <= height_band[1]`` (metres, cloud frame). An organized cloud (``height`` > 1:
+    rings × columns, as Ouster and Velodyne drivers publish) also gives the azimuths of its no-returns
+    (NaN points, :meth:`PointCloud.from_organized`)."""
     reader = _CdrReader(data)
     header_ns, frame_id = reader.header()
     height, width = reader.unpack(_IMAGE_SHAPE, 4)
@@ -521,6 +523,8 @@ def decode_point_cloud(data: bytes, stamp: float, height_band: tuple[float, floa
     rows = np.ascontiguousarray(raw[: row_step * height].reshape(height, row_step)[:, : width * point_step])
     structured = rows.view(dtype).reshape(-1)
     points = np.stack([structured["x"], structured["y"], structured["z"]], axis=1).astype(np.float32)
+    if height > 1:
+        return header_ns, PointCloud.from_organized(stamp, points.reshape(height, width, 3), height_band, frame_id)
     low, high = height_band
     keep = np.isfinite(points).all(axis=1) & (points[:, 2] >= low) & (points[:, 2] <= high)
     return header_ns, PointCloud(stamp, points[keep], frame_id)

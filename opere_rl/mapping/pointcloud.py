@@ -12,12 +12,14 @@ def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float 
     beam reads its nearest point's horizontal range.
 
     Beams cover [-π, π) in ``beams`` equal steps. A beam whose points all lie
-    beyond ``range_max`` (or closer than ``range_min``, at least one beyond)
-    reads +inf (no return within range, REP 117), one whose points all lie
-    closer than ``range_min`` reads -inf, and a beam with
-    no point at all reads NaN: no beam was there (a sensor with fewer columns
-    than ``beams`` leaves bins empty, and a cloud carries no point for a ray
-    without a return), so the map learns nothing along it.
+    beyond ``range_max`` (or closer than ``range_min``, at least one beyond),
+    or that holds only a no-return ray (``cloud.no_return_azimuths``: an
+    organized cloud's NaN points), reads +inf (no return within range, REP
+    117); one whose points all lie closer than ``range_min`` reads -inf, and
+    a beam with no point and no no-return at all reads NaN: no beam was there
+    (a sensor with fewer columns than ``beams`` leaves bins empty, and an
+    unorganized cloud carries no point for a ray without a return), so the
+    map learns nothing along it.
     """
     points = np.asarray(cloud.points, dtype=np.float64).reshape(-1, 3)
     distance = np.hypot(points[:, 0], points[:, 1])
@@ -25,9 +27,10 @@ def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float 
     azimuth = np.arctan2(points[finite, 1], points[finite, 0])
     distance = distance[finite]
     increment = 2 * np.pi / beams
-    beam = np.clip(np.floor((azimuth + np.pi) / increment).astype(np.int64), 0, beams - 1)
+    beam = _bins(azimuth, increment, beams)
     counts = np.bincount(beam, minlength=beams)
     beyond = np.bincount(beam, weights=distance > range_max, minlength=beams) > 0
+    beyond[_bins(np.asarray(cloud.no_return_azimuths, dtype=np.float64), increment, beams)] = True
     usable = (distance >= range_min) & (distance <= range_max)
     nearest = np.full(beams, np.inf)
     np.minimum.at(nearest, beam[usable], distance[usable])
@@ -46,3 +49,8 @@ def pointcloud_to_scan(cloud: PointCloud, *, beams: int = 720, range_min: float 
         frame_id=cloud.frame_id,
         mount=cloud.mount,
     )
+
+
+def _bins(azimuth: np.ndarray, increment: float, beams: int) -> np.ndarray:
+    """int64: the beam index of each azimuth (rad) in [-π, π]."""
+    return np.clip(np.floor((azimuth + np.pi) / increment).astype(np.int64), 0, beams - 1)
