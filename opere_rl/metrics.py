@@ -1,5 +1,6 @@
 """Evaluation metrics: NRMSE and R² of predicted against true values, decision regret, coverage,
-a path's reversals and revisits, and bootstrap intervals over seeds and episodes.
+a path's reversals and revisits, bootstrap intervals over seeds and episodes, and the headroom a
+state value has over a time-only one.
 
 Every metric takes tensors, numpy arrays or sequences and returns a float.
 """
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -127,6 +129,83 @@ def path_revisits(xy: ArrayLike, radius_m: float = 0.5, min_gap: int = 5) -> flo
     distance = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
     earlier = np.tril(np.ones_like(distance, dtype=bool), k=-min_gap)  # [t, u]: u <= t - min_gap
     return float(np.mean((earlier & (distance <= radius_m)).any(axis=1)))
+
+
+@dataclass(frozen=True)
+class Headroom:
+    """How much of a return the state can explain beyond the time left (:func:`return_headroom`).
+
+    ``var_return``: Var(G). ``time_only_mse``: E[(G − b(τ))²] of the time-only predictor on a world it
+    was not fitted on. ``noise_mse``: E[Var(G | s)], the error of the true value V(s) itself, which no
+    predictor of G from s can go below. ``world_level`` / ``state_level``: the variance of V(s) − b(τ)
+    between the worlds' means and within each world (the rollout means' own sampling noise taken out).
+    """
+
+    var_return: float
+    time_only_mse: float
+    noise_mse: float
+    world_level: float
+    state_level: float
+
+    @property
+    def r2_time_only(self) -> float:
+        return 1.0 - self.time_only_mse / self.var_return
+
+    @property
+    def r2_ceiling(self) -> float:
+        """The highest R² any predictor of G from the state can reach (the true value's)."""
+        return 1.0 - self.noise_mse / self.var_return
+
+    @property
+    def explainable(self) -> float:
+        """The share of the time-only predictor's squared error the true value removes."""
+        return 1.0 - self.noise_mse / self.time_only_mse
+
+
+def return_headroom(returns: ArrayLike, rollout_returns: ArrayLike, time_left: ArrayLike, worlds: ArrayLike) -> Headroom:
+    """What any predictor of the return from the state can gain over one from the time left alone.
+
+    For N states: ``returns`` [N], the return G that followed each in its episode; ``rollout_returns``
+    [N, n] (n ≥ 2), the returns of n further independent rollouts from it (their mean estimates V(s),
+    their sample variance Var(G | s)); ``time_left`` [N] (τ, compared exactly); ``worlds`` [N], the world
+    each state lies in. The time-only value b(τ) of a state is the mean rollout value of the states with
+    the same τ in the *other* worlds (leave one world out), as a time-only predictor meets a new world.
+
+    Raises:
+        ValueError: on mismatched lengths, fewer than two rollouts, fewer than two worlds, or a τ seen in
+            one world only.
+
+    Examples:
+        >>> h = return_headroom([5, 3, 10, 2], [[4, 6], [1, 3], [8, 10], [2, 2]], [2, 1, 2, 1], [0, 0, 1, 1])
+        >>> h.time_only_mse, h.noise_mse, round(h.explainable, 4), round(h.r2_ceiling, 4)
+        (10.5, 1.5, 0.8571, 0.8421)
+    """
+    returns = np.asarray(returns, dtype=np.float64).reshape(-1)
+    rollouts = np.asarray(rollout_returns, dtype=np.float64)
+    tau, world = np.asarray(time_left).reshape(-1), np.asarray(worlds).reshape(-1)
+    if rollouts.ndim != 2 or rollouts.shape[1] < 2:
+        raise ValueError(f"rollout_returns must be [N, n] with n >= 2 rollouts per state, got {list(rollouts.shape)}")
+    if not len(returns) == len(rollouts) == len(tau) == len(world):
+        raise ValueError(f"lengths differ: {len(returns)} returns, {len(rollouts)} states of rollouts, {len(tau)} times, {len(world)} worlds")
+    if len(np.unique(world)) < 2:
+        raise ValueError("need states from at least two worlds (the time-only value is fitted on the others)")
+    value, noise = rollouts.mean(axis=1), rollouts.var(axis=1, ddof=1)
+    baseline = np.empty_like(value)
+    for i in range(len(value)):
+        others = (tau == tau[i]) & (world != world[i])
+        if not others.any():
+            raise ValueError(f"time left {tau[i]} is seen in world {world[i]} only: no time-only value for it")
+        baseline[i] = value[others].mean()
+    excess = value - baseline
+    means = {w: excess[world == w].mean() for w in np.unique(world)}
+    between = np.array([means[w] for w in world])
+    return Headroom(
+        var_return=float(returns.var()),
+        time_only_mse=float(((returns - baseline) ** 2).mean()),
+        noise_mse=float(noise.mean()),
+        world_level=float(between.var()),
+        state_level=float(max(((excess - between) ** 2).mean() - (noise / rollouts.shape[1]).mean(), 0.0)),
+    )
 
 
 def _pair(first: ArrayLike, second: ArrayLike, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
