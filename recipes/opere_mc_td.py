@@ -205,18 +205,22 @@ class Run:
     def tuning(self, models, validation) -> dict:
         """The online setting (learning rate × trainable parameters × anchor × λ, :func:`opere_mc_td_utils.online_settings`)
         with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
-        ``online.min_gain``, :func:`opere_mc_td_utils.pick_online_setting`), with each setting's NRMSE and mean shift (the
+        ``online.min_gain`` overall and is no worse on any episode, :func:`opere_mc_td_utils.pick_online_setting`),
+        with each setting's NRMSE (overall and per episode) and mean shift (the
         mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
         episodes, truth = episodes_of(validation), validation.get(keys.MC_RETURN)[:, 0]
+        lengths = [len(e) for e in episodes]
         offline = ensemble_predictions(models["Ours"], validation)["value"]
-        scores, shifts, settings = {}, {}, online_settings(self.cfg.online)
+        scores, per_episode, shifts, settings = {}, {}, {}, online_settings(self.cfg.online)
         with torch_threads(1):
             for name, setting in settings.items():
                 value = online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
                 scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
+                per_episode[name] = [nrmse(v, t) for v, t in zip(value.split(lengths), truth.split(lengths))]
         curves = self.validation_curves()
-        best = pick_online_setting(scores, self.cfg.online.min_gain)
+        best = pick_online_setting(scores, self.cfg.online.min_gain, per_episode)
         return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
+                "validation_nrmse_by_online_setting_and_episode": per_episode,
                 "validation_mean_shift_by_online_setting": shifts,
                 "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
 

@@ -254,16 +254,22 @@ def online_settings(online_cfg) -> dict[str, dict]:
     return settings
 
 
-def pick_online_setting(scores: dict[str, float], min_gain: float) -> str:
-    """The name of the online setting to use, from validation NRMSE ``scores`` by name: the lowest, but
-    adaptation ("none" is lr 0) only where it beats no adaptation by the relative margin ``min_gain``
-    (one validation world's NRMSE moves by a few percent between settings that do the same)."""
+def pick_online_setting(scores: dict[str, float], min_gain: float, per_episode: dict[str, list[float]] | None = None) -> str:
+    """The name of the online setting to use, from validation NRMSE ``scores`` by name: the lowest of those
+    that beat no adaptation ("none", lr 0) by the relative margin ``min_gain`` (one validation world's NRMSE
+    moves by a few percent between settings that do the same) and, given ``per_episode`` (each setting's
+    NRMSE on each validation episode, in one order), do no worse than it on any episode; "none" where no
+    setting does (a setting that blows up on one episode is not kept for a gain on the others)."""
     if not 0 <= min_gain < 1:
         raise ValueError(f"online.min_gain must be in [0, 1), got {min_gain}")
-    best = min(scores, key=scores.get)
-    if "none" in scores and scores[best] > scores["none"] * (1 - min_gain):
-        return "none"
-    return best
+    if "none" not in scores:
+        return min(scores, key=scores.get)
+
+    def safe(name: str) -> bool:
+        return per_episode is None or all(a <= b for a, b in zip(per_episode[name], per_episode["none"], strict=True))
+
+    passing = [name for name in scores if name != "none" and scores[name] <= scores["none"] * (1 - min_gain) and safe(name)]
+    return min(passing, key=scores.get) if passing else "none"
 
 
 def budget(train_cfg) -> OfflineTraining:

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 TINY = [
     "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false", "worlds.train=2", "kth.plans=[50052751]",
-    "data.train_episodes=1", "data.validation_episodes=1", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
+    "data.train_episodes=1", "data.validation_episodes=2", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
     "online.lr=[0.0,1.0e-4]", "online.trainable=[all,head]",
     "model.hidden=16", "train.epochs=1", "train.batch_size=4", "baselines.bc_epochs=2",
     "regret.per_episode=2", "regret.rollouts=1", "regret.horizon=3", "regret.min_margin=0.0", "closed_loop.steps=4",
@@ -108,9 +108,12 @@ def test_worlds_are_split_and_settings_chosen_on_validation_worlds(first_run: Pa
             scores = tuned["validation_nrmse_by_online_setting"]
             grid = {"none", *(f"lr 0.0001, {t}{lam}" for t in ("all", "head") for lam in ("", ", λ 0.9"))}
             assert set(scores) == grid == set(tuned["validation_mean_shift_by_online_setting"])
-            best = min(scores, key=scores.get)
-            if scores[best] > 0.95 * scores["none"]:  # online.min_gain 0.05: adaptation must beat none by 5 %
-                best = "none"
+            per_episode = tuned["validation_nrmse_by_online_setting_and_episode"]
+            assert set(per_episode) == grid and all(len(v) == 2 for v in per_episode.values())  # two validation episodes
+            # online.min_gain 0.05: adaptation must beat none by 5 % overall, and be no worse on either episode
+            passing = {n: v for n, v in scores.items() if n != "none" and v <= 0.95 * scores["none"]
+                       and all(a <= b for a, b in zip(per_episode[n], per_episode["none"]))}
+            best = min(passing, key=passing.get) if passing else "none"
             assert tuned["online"] == {"lr": 0.0 if best == "none" else 1e-4, "trainable": "head" if "head" in best else "all",
                                        "anchor": 0.0, "lmbda": 0.9 if "λ" in best else 0.0}
             curves = json.loads((first_run / "runs" / env / f"seed_{seed}" / "checkpoints" / "validation_curves.json").read_text())
