@@ -243,9 +243,9 @@ def test_episodes_of_gives_each_episode_whole_in_order(dataset_path: Path, traje
     for number, episode in enumerate(episodes):
         assert_same_rows(episode.exclude(keys.MC_RETURN), data[data.get(keys.EPISODE) == number])
     interleaved = data[torch.tensor([0, int((data.get(keys.EPISODE) == 0).sum()), 1])]
-    with pytest.raises(OpereError, match="contiguous"):
+    with pytest.raises(OpereError, match="the steps of episode 0 are not contiguous"):
         episodes_of(interleaved)
-    with pytest.raises(OpereError, match="contiguous"):
+    with pytest.raises(OpereError, match="the steps of episode 0 are not contiguous"):
         split_episodes(interleaved)
 
 

@@ -388,14 +388,11 @@ def _check_episodes(data: TensorDictBase, where: str, path: Path) -> list[int]:
     episode = data.get(EPISODE)
     step = data.get(STEP)
     done = data.get((NEXT, DONE)).reshape(-1)
-    ids, lengths = torch.unique_consecutive(episode, return_counts=True)
-    if len(torch.unique(ids)) != len(ids):
-        values, counts = torch.unique(ids, return_counts=True)
-        raise OpereError(
-            f"{where}: the steps of episode {int(values[counts > 1][0])} are not contiguous "
-            "(its rows are interleaved with another episode's)",
-            path,
-        )
+    try:
+        lengths = episode_lengths(episode)
+    except OpereError as error:
+        raise OpereError(f"{where}: {error}", path) from None
+    ids = episode[lengths.cumsum(0) - lengths]
     expected_step = step_in_episode(lengths)
     wrong = torch.nonzero(step != expected_step)
     if len(wrong):

@@ -21,8 +21,10 @@ def episode_lengths(episode: torch.Tensor) -> torch.Tensor:
         OpereError: if an episode's steps are not contiguous.
     """
     ids, lengths = torch.unique_consecutive(episode.reshape(-1), return_counts=True)
-    if len(torch.unique(ids)) != len(ids):
-        raise OpereError("the steps of each episode must be contiguous (an episode id appears in two separate runs of rows)")
+    values, counts = torch.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        raise OpereError(f"the steps of episode {int(values[counts > 1][0])} are not contiguous "
+                         "(its rows are interleaved with another episode's)")
     return lengths
 
 
