@@ -29,6 +29,11 @@ TRUNCATED = "truncated"  # bool [1], under "next"
 
 MC_RETURN = "mc_return"  # float32 [1]: G_t over the whole episode
 STATE_VALUE = "state_value"  # float32 [1]: a value module's output
+STATE_VALUE_MEMBERS = "state_value_members"  # float32 [E, 1]: each ensemble member's (MinEnsembleValue)
+ACTION_VALUE = "action_value"  # float32 [K]: Q(s, ·) over the candidates (FQE's critic)
+LOGITS = "logits"  # float32 [K]: a policy network's candidate logits (behaviour cloning)
+DICE_NU = "nu"  # float32 [K]: DICE's ν(s, ·)
+DICE_ZETA = "zeta"  # float32 [K]: DICE's ζ(s, ·), the correction ratio
 TARGET_ACTION_PROBS = ("target", "action_probs")  # float32 [K]
 BEHAVIOUR_ACTION_PROBS = "action_probs"  # float32 [K]: logged behaviour probabilities
 

@@ -37,8 +37,8 @@ from opere_rl.modules import (
     fit_time_baselines, set_output_scale,
 )
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
-from opere_rl.objectives.bc import LOGITS, write_action_log_prob
-from opere_rl.objectives.fqe import ACTION_VALUE, fqe_state_value
+from opere_rl.objectives.bc import write_action_log_prob
+from opere_rl.objectives.fqe import fqe_state_value
 from opere_rl.metrics import nrmse, path_reversals, path_revisits
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
@@ -356,7 +356,7 @@ def validation_nrmse(value: MinEnsembleValue, data: TensorDictBase) -> float:
 def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log) -> MinEnsembleValue:
     """The IS baseline as OPERE ran it: clone π_B from the logged actions, then regress V on the
     per-decision importance-weighted returns G_t (``ISValueLoss``'s targets over whole episodes)."""
-    behaviour = candidate_network(model_cfg, LOGITS, seed, images=False)
+    behaviour = candidate_network(model_cfg, keys.LOGITS, seed, images=False)
     bc_training = OfflineTraining(epochs=cfg.bc_epochs, batch_size=training.batch_size, lr=cfg.bc_lr)
     train_offline(
         BehaviourCloningLoss(behaviour), data.select(keys.CANDIDATES, keys.CANDIDATE_MASK, keys.ACTION), bc_training,
@@ -376,7 +376,7 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
 def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> FQELoss:
     """FQE with a per-candidate Q network (same encoders as the value ensemble, outputs in ``scale``
     units: the MC returns'); its state dict is the checkpoint."""
-    return FQELoss(candidate_network(model_cfg, ACTION_VALUE, seed, scale=scale), gamma=cfg.gamma, tau=cfg.fqe_tau)
+    return FQELoss(candidate_network(model_cfg, keys.ACTION_VALUE, seed, scale=scale), gamma=cfg.gamma, tau=cfg.fqe_tau)
 
 
 def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log) -> FQELoss:
@@ -387,8 +387,8 @@ def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, se
 def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> DICELoss:
     """DICE (``cfg.dice``: BestDICE by default) with per-candidate ν (a Q function: outputs in ``scale``
     units) and ζ (a density ratio around 1: unscaled) networks."""
-    nu = candidate_network(model_cfg, "nu", seed, scale=scale)
-    zeta = candidate_network(model_cfg, "zeta", seed + 1)
+    nu = candidate_network(model_cfg, keys.DICE_NU, seed, scale=scale)
+    zeta = candidate_network(model_cfg, keys.DICE_ZETA, seed + 1)
     return DICELoss(nu, zeta, gamma=cfg.gamma, **DICE_VARIANTS[cfg.dice])
 
 
@@ -400,15 +400,15 @@ def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, 
 # ---- value predictions on test episodes ------------------------------------------------------
 def ensemble_predictions(value: MinEnsembleValue, data: TensorDictBase) -> dict[str, torch.Tensor]:
     """``value`` [N] (the min) and ``members`` [N, E] of a fixed ensemble."""
-    out = batched_eval(value, data.select(*value.in_keys), (keys.STATE_VALUE, "state_value_members"))
-    return {"value": out[keys.STATE_VALUE][:, 0], "members": out["state_value_members"][..., 0]}
+    out = batched_eval(value, data.select(*value.in_keys), (keys.STATE_VALUE, keys.STATE_VALUE_MEMBERS))
+    return {"value": out[keys.STATE_VALUE][:, 0], "members": out[keys.STATE_VALUE_MEMBERS][..., 0]}
 
 
 def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tensor:
     """V(s) = Σ_a π(a|s) Q(s, a) [N] of FQE's Q network or DICE's ν (its Q^π)."""
     network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
     params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
-    out_key = ACTION_VALUE if isinstance(loss, FQELoss) else "nu"
+    out_key = keys.ACTION_VALUE if isinstance(loss, FQELoss) else keys.DICE_NU
     with params.to_module(network):
         q = batched_eval(network, data.select(*IMAGE_KEYS, keys.CANDIDATES), (out_key,)).get(out_key)
     return fqe_state_value(q, data.get(keys.TARGET_ACTION_PROBS), data.get(keys.CANDIDATE_MASK)[:])[:, 0]
@@ -458,7 +458,7 @@ def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
     """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s."""
     network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
     params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
-    out_key = ACTION_VALUE if isinstance(loss, FQELoss) else "nu"
+    out_key = keys.ACTION_VALUE if isinstance(loss, FQELoss) else keys.DICE_NU
 
     def score(observation: dict, lookahead: dict) -> np.ndarray:
         batch = TensorDict({k: torch.from_numpy(observation[k])[None] for k in (*IMAGE_KEYS, keys.CANDIDATES)}, batch_size=[1])

@@ -15,12 +15,10 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from opere_rl.keys import ACTION, ACTION_LOG_PROB, CANDIDATE_MASK
+from opere_rl.keys import ACTION, ACTION_LOG_PROB, CANDIDATE_MASK, LOGITS
 from opere_rl.objectives.fqe import run_functional
 from opere_rl.objectives.keys import InKeysFromTensorKeys
 from opere_rl.objectives.value import Reduction
-
-LOGITS = "logits"
 
 
 def masked_log_probs(logits: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -37,7 +37,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from opere_rl.keys import ACTION, CANDIDATE_MASK, DONE, NEXT, REWARD, STEP, TARGET_ACTION_PROBS, TERMINATED
+from opere_rl.keys import ACTION, CANDIDATE_MASK, DICE_NU, DICE_ZETA, DONE, NEXT, REWARD, STEP, TARGET_ACTION_PROBS, TERMINATED
 from opere_rl.objectives.fqe import fqe_state_value, run_functional
 from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 
@@ -98,8 +98,8 @@ class DICELoss(InKeysFromTensorKeys, LossModule):
         """Configurable keys (``set_keys``): nu, zeta (network outputs), action, step, action_probs,
         candidate_mask (both also under "next"), reward / done / terminated (under "next")."""
 
-        nu: NestedKey = "nu"
-        zeta: NestedKey = "zeta"
+        nu: NestedKey = DICE_NU
+        zeta: NestedKey = DICE_ZETA
         action: NestedKey = ACTION
         step: NestedKey = STEP
         action_probs: NestedKey = TARGET_ACTION_PROBS

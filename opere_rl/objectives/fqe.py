@@ -19,12 +19,10 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, distance_loss
 
-from opere_rl.keys import ACTION, CANDIDATE_MASK, DONE, NEXT, REWARD, TARGET_ACTION_PROBS, TERMINATED
+from opere_rl.keys import ACTION, ACTION_VALUE, CANDIDATE_MASK, DONE, NEXT, REWARD, TARGET_ACTION_PROBS, TERMINATED
 from opere_rl.modules.value import eval_mode
 from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 from opere_rl.objectives.value import LossFunction, Reduction
-
-ACTION_VALUE = "action_value"
 
 
 def fqe_state_value(action_value: torch.Tensor, action_probs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

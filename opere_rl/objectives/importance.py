@@ -23,7 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 
-from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, REWARD, STATE_VALUE, TARGET_ACTION_PROBS
+from opere_rl.keys import ACTION, ACTION_LOG_PROB, EPISODE, NEXT, REWARD, STATE_VALUE, STATE_VALUE_MEMBERS, TARGET_ACTION_PROBS
 from opere_rl.data.episodes import episode_lengths, episode_mask, episode_of_step, pad_episodes, step_in_episode
 from opere_rl.objectives.keys import nested_key
 from opere_rl.objectives.value import LossFunction, Reduction, ValueLossBase
@@ -137,7 +137,7 @@ class ISValueLoss(ValueLossBase):
         action_log_prob, action_probs, episode, reward (under "next")."""
 
         value: NestedKey = STATE_VALUE
-        value_members: NestedKey = "state_value_members"
+        value_members: NestedKey = STATE_VALUE_MEMBERS
         action: NestedKey = ACTION
         action_log_prob: NestedKey = ACTION_LOG_PROB
         action_probs: NestedKey = TARGET_ACTION_PROBS

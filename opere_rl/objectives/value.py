@@ -19,7 +19,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator, distance_loss
 
-from opere_rl.keys import DONE, MC_RETURN, NEXT, REWARD, STATE_VALUE, TERMINATED
+from opere_rl.keys import DONE, MC_RETURN, NEXT, REWARD, STATE_VALUE, STATE_VALUE_MEMBERS, TERMINATED
 from opere_rl.modules.value import eval_mode
 from opere_rl.objectives.keys import InKeysFromTensorKeys, nested_key
 
@@ -96,7 +96,7 @@ class MCValueLoss(ValueLossBase):
         """Configurable keys (``set_keys``): value, value_members (read from the network), mc_return."""
 
         value: NestedKey = STATE_VALUE
-        value_members: NestedKey = "state_value_members"
+        value_members: NestedKey = STATE_VALUE_MEMBERS
         mc_return: NestedKey = MC_RETURN
 
     tensor_keys: _AcceptedKeys
@@ -171,7 +171,7 @@ class TD0ValueLoss(ValueLossBase):
         """Configurable keys (``set_keys``): value, value_members; reward, done, terminated (under "next")."""
 
         value: NestedKey = STATE_VALUE
-        value_members: NestedKey = "state_value_members"
+        value_members: NestedKey = STATE_VALUE_MEMBERS
         reward: NestedKey = REWARD
         done: NestedKey = DONE
         terminated: NestedKey = TERMINATED

@@ -19,7 +19,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from opere_rl.keys import ACTION, CANDIDATE_MASK, NEXT, STEP, TARGET_ACTION_PROBS
+from opere_rl.keys import (
+    ACTION, ACTION_VALUE, CANDIDATE_MASK, DICE_NU, DICE_ZETA, DONE, NEXT, OBSERVATION, REWARD, STEP, TARGET_ACTION_PROBS, TERMINATED,
+)
 from opere_rl.objectives.dice import DICE_VARIANTS, DICELoss
 from opere_rl.objectives.fqe import FQELoss
 from opere_rl.data.episodes import episode_of_step, step_in_episode
@@ -74,16 +76,16 @@ def training_data(
     terminated = data.get(keys.next_terminated).as_subclass(torch.Tensor).cpu().reshape(-1, 1).bool()
     steps = TensorDict(
         {
-            "observation": encoder(obs),
+            OBSERVATION: encoder(obs),
             ACTION: data.get(keys.action).as_subclass(torch.Tensor).cpu().reshape(-1),
             STEP: step_in_episode(lengths),
             TARGET_ACTION_PROBS: probs.float(),
             NEXT: {
-                "observation": encoder(next_obs),
+                OBSERVATION: encoder(next_obs),
                 TARGET_ACTION_PROBS: next_probs.float(),
-                "reward": reward,
-                "done": terminated,
-                "terminated": terminated,
+                REWARD: reward,
+                DONE: terminated,
+                TERMINATED: terminated,
             },
         },
         batch_size=[data.shape[0]],
@@ -117,8 +119,8 @@ def fit_fqe(steps: TensorDict, encoder: _Encoder, gamma: float, training: Neural
     """A Q function (observation [M, ...], action [M]) -> Q [M], trained with :class:`~opere_rl.objectives.FQELoss`."""
     n_actions = steps.get(TARGET_ACTION_PROBS).shape[-1]
     with seeded(seed):
-        net = _mlp(steps.get("observation").shape[-1], n_actions, training.hidden)
-    q_network = TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"])
+        net = _mlp(steps.get(OBSERVATION).shape[-1], n_actions, training.hidden)
+    q_network = TensorDictModule(net, in_keys=[OBSERVATION], out_keys=[ACTION_VALUE])
     loss = FQELoss(q_network, gamma=gamma, hard_update_period=training.target_update_period)
     _train(loss, steps, training, torch.Generator().manual_seed(seed), loss.update_target)
 
@@ -137,10 +139,10 @@ def dice_estimator(
     BestDICE: Σ_e c_e Σ_t ζ r / Σ_e c_e Σ_t ζ (1 − γ'); DualDICE: Σ_e c_e Σ_t ζ r / Σ_e c_e T_e.
     """
     n_actions = steps.get(TARGET_ACTION_PROBS).shape[-1]
-    features = steps.get("observation").shape[-1]
+    features = steps.get(OBSERVATION).shape[-1]
     with seeded(seed):
-        nu = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=["observation"], out_keys=["nu"])
-        zeta = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=["observation"], out_keys=["zeta"])
+        nu = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=[OBSERVATION], out_keys=[DICE_NU])
+        zeta = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=[OBSERVATION], out_keys=[DICE_ZETA])
     loss = DICELoss(nu, zeta, gamma=gamma, **DICE_VARIANTS[method])
     _train(loss, steps, training, torch.Generator().manual_seed(seed), lambda: None)
     with torch.no_grad():
