@@ -18,7 +18,6 @@ and method) to ``output_dir``.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 import warnings
@@ -34,29 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ope_gym_utils as U  # noqa: E402
 
 from opere_rl.atomic import write_atomic  # noqa: E402
-from opere_rl.ope import plot_selection, select  # noqa: E402
-
-
-def estimate_table(selection, truth: dict[str, float]) -> list[str]:
-    """Markdown rows: each method's estimate [interval] per policy, and how many intervals hold the truth."""
-    names = list(truth)
-    rows = ["| method | " + " | ".join(names) + " | truth in CI |", "|---" * (len(names) + 2) + "|"]
-    rows.append("| exact (DP) | " + " | ".join(f"{truth[n]:.3f}" for n in names) + " | |")
-    for method, per_policy in selection.estimates.items():
-        cells = [f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]" for r in per_policy.values()]
-        inside = sum(r.ci_low <= truth[n] <= r.ci_high for n, r in per_policy.items())
-        rows.append(f"| {method} | " + " | ".join(cells) + f" | {inside}/{len(names)} |")
-    return rows
-
-
-def metric_table(selection) -> list[str]:
-    """Markdown rows: each method's selection metrics with their bootstrap intervals."""
-    names = list(next(iter(selection.metrics.values())))
-    rows = ["| method | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
-    for method, metrics in selection.metrics.items():
-        cells = [f"{m.value:.3f} [{m.ci_low:.3f}, {m.ci_high:.3f}]" if math.isfinite(m.value) else "n/a" for m in metrics.values()]
-        rows.append(f"| {method} | " + " | ".join(cells) + " |")
-    return rows
+from opere_rl.ope import estimate_rows, metric_rows, plot_selection, select  # noqa: E402
 
 
 @hydra.main(config_path=".", config_name="ope_gym", version_base=None)
@@ -96,7 +73,7 @@ def main(cfg: DictConfig) -> None:
         "## Estimates [95% bootstrap interval] against the exact value",
         "",
     ]
-    text = "\n".join([*header, *estimate_table(selection, truth), "", "## Selection metrics [bootstrap interval]", "", *metric_table(selection), ""])
+    text = "\n".join([*header, *estimate_rows(selection, "exact (DP)"), "", "## Selection metrics [bootstrap interval]", "", *metric_rows(selection), ""])
     print(text)
     seconds = time.perf_counter() - t0
     print(f"done in {seconds:.0f} s (collection {collected_s:.0f} s); results in {out}")

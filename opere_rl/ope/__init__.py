@@ -8,7 +8,7 @@
 from opere_rl.ope.estimate import METHODS, OPEResult, estimate, log_importance_ratios, target_action_probs
 from opere_rl.ope.keys import OPEKeys
 from opere_rl.ope.neural import NeuralTraining
-from opere_rl.ope.select import Metric, Selection, plot_selection, select, selection_metrics
+from opere_rl.ope.select import Metric, Selection, estimate_rows, metric_rows, plot_selection, select, selection_metrics
 
 __all__ = [
     "METHODS",
@@ -19,6 +19,8 @@ __all__ = [
     "Selection",
     "estimate",
     "log_importance_ratios",
+    "estimate_rows",
+    "metric_rows",
     "plot_selection",
     "select",
     "selection_metrics",

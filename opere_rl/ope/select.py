@@ -163,6 +163,29 @@ def _metric(value: float, resampled: list[float], confidence: float) -> Metric:
     return Metric(value=value, ci_low=low, ci_high=high)
 
 
+def estimate_rows(selection: Selection, truth_label: str = "truth") -> list[str]:
+    """Markdown table rows: the true values (labelled ``truth_label``), then each method's estimate [interval]
+    per policy and how many of its intervals hold the truth (``selection`` must have true values)."""
+    truth, names = selection.true_values, list(selection.true_values)
+    rows = ["| method | " + " | ".join(names) + " | truth in CI |", "|---" * (len(names) + 2) + "|"]
+    rows.append(f"| {truth_label} | " + " | ".join(f"{truth[n]:.3f}" for n in names) + " | |")
+    for method, per_policy in selection.estimates.items():
+        cells = [f"{per_policy[n].value:.3f} [{per_policy[n].ci_low:.3f}, {per_policy[n].ci_high:.3f}]" for n in names]
+        inside = sum(per_policy[n].ci_low <= truth[n] <= per_policy[n].ci_high for n in names)
+        rows.append(f"| {method} | " + " | ".join(cells) + f" | {inside}/{len(names)} |")
+    return rows
+
+
+def metric_rows(selection: Selection) -> list[str]:
+    """Markdown table rows: each method's selection metrics with their bootstrap intervals (n/a where undefined)."""
+    names = list(next(iter(selection.metrics.values())))
+    rows = ["| method | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for method, metrics in selection.metrics.items():
+        cells = [f"{m.value:.3f} [{m.ci_low:.3f}, {m.ci_high:.3f}]" if math.isfinite(m.value) else "n/a" for m in metrics.values()]
+        rows.append(f"| {method} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def plot_selection(selection: Selection, path: str | Path) -> Path:
     """Estimate ± interval of each policy, one panel per method, with the true values where known; PNG at ``path``."""
     import matplotlib
