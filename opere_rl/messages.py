@@ -78,10 +78,10 @@ class PointCloud:
         without a return) → its finite points with ``height_band[0] <= z <= height_band[1]`` and the
         azimuths of the columns holding a no-return.
 
-        A column's azimuth is the circular mean of its finite points'; a column with none takes the
-        straight line through the others' (unwrapped) azimuths against column index, as a spinning
-        sensor sweeps its columns at an even pace. With fewer than two columns to fit it from, no
-        azimuth can be told and no no-return is kept.
+        A column's azimuth is the circular mean of its finite points'; a column with none takes its
+        nearest such column's plus the sweep's step per column times their distance in columns (a
+        spinning sensor sweeps its columns at an even pace). With fewer than two columns holding a
+        finite point no azimuth can be told and no no-return is kept.
 
         Examples:
             >>> azimuth = np.radians(45.0 * np.arange(8))  # one ring of 8 columns, 45° apart
