@@ -19,8 +19,9 @@ Measures, in one run:
 - online under load: p50/p99 of the adapter's step at 64 px, with no
   co-tenant started and with 2 busy-loop processes keeping both cores busy
   (a robot's SLAM and planner), the caller at torch's default threads: the
-  adapter on its own 1 thread (its default) against the adapter on the
-  caller's threads (``threads=None``), each in a fresh process.
+  adapter on its own 1 thread (its default), updating all parameters or the
+  heads only (``trainable="head"``: the encoders run forward only), against
+  the adapter on the caller's threads (``threads=None``), each in a fresh process.
 - the thread count matters most on a shared machine: with a co-tenant busy,
   libgomp's spin-waiting makes 2 threads many times slower than 1
   (``OMP_WAIT_POLICY=PASSIVE``, set before Python starts, avoids the collapse).
@@ -301,17 +302,25 @@ def _busy() -> None:
         pass
 
 
-def _under_load_latencies(px: int, steps: int, budget_s: float, threads: int | None) -> list[float]:
-    """Seconds of each step of one adapter (``threads``: its own thread count, or ``None``: the caller's) in
-    this fresh process, the caller at torch's default threads."""
-    adapter, step = make_adapter(px, {"threads": threads}, "loop"), transition(px)
+def _under_load_latencies(px: int, steps: int, budget_s: float, threads: int | None, trainable: str) -> list[float]:
+    """Seconds of each step of one adapter (``threads``: its own thread count, or ``None``: the caller's;
+    ``trainable``: all parameters or the heads only) in this fresh process, the caller at torch's default threads."""
+    adapter, step = make_adapter(px, {"threads": threads, "trainable": trainable}, "loop"), transition(px)
     return round_robin({"step": (DEFAULT_THREADS, lambda: adapter.step(step))}, steps, warmup=3, budget_s=budget_s)["step"]
+
+
+#: (name, the adapter's threads (None: the caller's), trainable) of the steps timed under load
+UNDER_LOAD_CONFIGS = (
+    ("adapter's own 1 thread", 1, "all"),
+    ("adapter's own 1 thread, heads only", 1, "head"),
+    (f"caller's {DEFAULT_THREADS} threads", None, "all"),
+)
 
 
 def bench_online_under_load(px: int, steps: int, budget_s: float, busy: int = 2) -> list[dict]:
     """The online step (p50/p99) with no co-tenant started and with ``busy`` busy-loop processes: the
-    adapter on its own 1 thread (its default) against the adapter on the caller's threads (torch's
-    default), each in a fresh process of its own (a 2-thread process's spinning OpenMP workers would
+    adapter on its own 1 thread (its default; all parameters, and the heads only) against the adapter on
+    the caller's threads (torch's default), each in a fresh process of its own (a 2-thread process's spinning OpenMP workers would
     slow whatever runs beside it; a 2-thread step under load is slow: ``budget_s`` bounds it, at least 3 steps)."""
     import multiprocessing
 
@@ -322,10 +331,10 @@ def bench_online_under_load(px: int, steps: int, budget_s: float, busy: int = 2)
         for hog in hogs:
             hog.start()
         try:
-            for name, threads in (("adapter's own 1 thread", 1), (f"caller's {DEFAULT_THREADS} threads", None)):
+            for name, threads, trainable in UNDER_LOAD_CONFIGS:
                 load_before = os.getloadavg()[0]
                 with context.Pool(1) as pool:
-                    ts = pool.apply(_under_load_latencies, (px, steps, budget_s, threads))
+                    ts = pool.apply(_under_load_latencies, (px, steps, budget_s, threads, trainable))
                 row = {**latency_row(px, name, threads or DEFAULT_THREADS, ts, None), "busy_processes": load,
                        "load_average_1min_before": load_before}
                 rows.append(row)
