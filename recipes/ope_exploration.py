@@ -72,16 +72,23 @@ def logged_episodes(cfg: DictConfig, worlds: list[int], bar: tqdm) -> tuple[torc
 
 
 def true_values(cfg: DictConfig, policies: dict[str, CandidatePolicy], starts: list[tuple[int, int]], bar: tqdm) -> dict[str, float]:
-    """Each policy's mean discounted return over ``truth_rollouts`` rollouts from every logged start state."""
-    totals = {name: 0.0 for name in policies}
-    for w, seed in starts:
-        env = ExplorationEnv(cfg.env_name, world_seed=w, **cfg.env)
-        env.reset(seed=seed)
-        start = [env.get_state()]
+    """Each policy's mean discounted return over ``truth_rollouts`` rollouts from every logged start state
+    (one batch of rollouts per world and policy)."""
+    seeds_by_world: dict[int, list[int]] = {}
+    for world, seed in starts:
+        seeds_by_world.setdefault(world, []).append(seed)
+    totals = dict.fromkeys(policies, 0.0)
+    for world, seeds in seeds_by_world.items():
+        env = ExplorationEnv(cfg.env_name, world_seed=world, **cfg.env)
+        snapshots = []
+        for seed in seeds:
+            env.reset(seed=seed)
+            snapshots.append(env.get_state())
         for name, policy in policies.items():
-            truth = ground_truth_values(env, start, policy, cfg.truth_rollouts, cfg.gamma, processes=cfg.processes, seed=seed, progress=False)
-            totals[name] += float(truth.mean[0]) / len(starts)
-            bar.update(1)
+            truth = ground_truth_values(env, snapshots, policy, cfg.truth_rollouts, cfg.gamma, processes=cfg.processes,
+                                        seed=world, progress=False)
+            totals[name] += float(truth.mean.sum()) / len(starts)
+            bar.update(len(seeds))
     return totals
 
 
