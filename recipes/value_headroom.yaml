@@ -1,5 +1,6 @@
 # How much can any state value gain over a time-only one? `python recipes/value_headroom.py [key=value ...]`.
-# The default (four environments, 6 worlds each) takes about 12 min on a 2-core CPU.
+# The default (four environments, 6 worlds each, 2880 rollouts) took 49 min with processes=1 on a 2-core CPU shared with
+# three other jobs (2026-12-17); the rollouts dominate and spread over `processes`.
 envs: [corridor, room, mine, cave]
 seed: 0              # run 0's validation worlds (opere_mc_td's world splits): never a test world
 worlds: 6            # validation worlds per environment, one target-policy episode each
