@@ -51,6 +51,6 @@ def test_the_policies_cover_the_kth_floor_plans(floor_plans):
     check([o for o in floor_plans if plan(o) != KNOWN_SHORTFALL])
 
 
-@pytest.mark.xfail(strict=True, reason="nearest-frontier ends early on the largest KTH plan (0.59 coverage): issue 12 leaves this open")
+@pytest.mark.xfail(strict=True, reason="nearest-frontier ends early on the largest KTH plan (0.81 coverage at its budget): issue 12 leaves this open")
 def test_nearest_frontier_covers_the_largest_kth_plan(floor_plans):
     check([o for o in floor_plans if plan(o) == KNOWN_SHORTFALL])
