@@ -12,10 +12,6 @@ from opere_rl.envs.goals import STALL_STEPS
 from tests.coverage_missions import POLICIES, all_missions, run_missions
 
 pytestmark = pytest.mark.slow
-#: Known to fail: nearest-frontier on the largest KTH plan (9,300 m² reachable) has 0.81 LiDAR coverage at the
-#: end of its 6,172-step budget (25 stalls; every goal given up is one the planner could get no nearer to);
-#: measured 2026-12-17, with the cell-by-cell replanning at shut doors (0.59 without it, no candidate left at step 2,789).
-KNOWN_SHORTFALL = ("50010535_PLAN1", "nearest")
 
 
 def plan(outcome: dict) -> tuple[str, str]:
@@ -47,10 +43,7 @@ def test_every_policy_covers_the_procedural_worlds(procedural):
 
 
 def test_the_policies_cover_the_kth_floor_plans(floor_plans):
+    """All eight plans, the largest (50010535_PLAN1, 9,300 m² reachable, nearest-frontier) included."""
     assert len(floor_plans) == 8 and {o["mission"].policy for o in floor_plans} == set(POLICIES)
-    check([o for o in floor_plans if plan(o) != KNOWN_SHORTFALL])
-
-
-@pytest.mark.xfail(strict=True, reason="nearest-frontier ends early on the largest KTH plan (0.81 coverage at its budget): issue 12 leaves this open")
-def test_nearest_frontier_covers_the_largest_kth_plan(floor_plans):
-    check([o for o in floor_plans if plan(o) == KNOWN_SHORTFALL])
+    assert ("50010535_PLAN1", "nearest") in {plan(o) for o in floor_plans}
+    check(floor_plans)

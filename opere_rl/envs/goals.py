@@ -36,8 +36,11 @@ from opere_rl.keys import CANDIDATE_FEATURES
 ARRIVAL_RADIUS_M = 0.5
 #: Viewpoints within this (metres) of a pose the robot ended a cycle at are not offered.
 VISITED_RADIUS_M = 0.75
-#: Candidates within this (metres) of a blacklisted goal are not offered.
-BLACKLIST_RADIUS_M = 1.0
+#: Candidates within this (metres) of a blacklisted goal are not offered. A frontier the planner cannot
+#: reach comes as a row of pieces (at most 40 cells each); at 1 m the robot tried them one by one
+#: (nearest-frontier on the largest KTH plan: 160 goals given up, 0.81 coverage at its budget); at 2 m that
+#: mission ends at 0.98 with 1 stall, at 3 m at 0.88 (reachable frontiers near the unreachable ones lost).
+BLACKLIST_RADIUS_M = 2.0
 #: Cycles a goal may be pursued without getting nearer or seeing a new cell before it is blacklisted.
 PROGRESS_TIMEOUT_STEPS = 10
 #: Getting nearer means the path left shrank by more than this (metres) since the last cycle.
