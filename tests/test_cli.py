@@ -118,6 +118,8 @@ def test_an_interrupted_ingest_leaves_nothing_behind(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # as from a shell: a pytest-xdist worker ignores SIGINT, and a child Python inherits that and never sees Ctrl-C
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".dataset.*.building")) and process.poll() is None and time.monotonic() < deadline:
