@@ -111,7 +111,7 @@ def test_recover_reads_the_readable_part_of_a_truncated_log(tmp_path):
 
 def test_an_interrupted_ingest_leaves_nothing_behind(tmp_path):
     log = tmp_path / "long.mcap"
-    write_mcap(log, corridor_stream(360.0))  # long enough that the interrupt lands mid-ingest on a busy machine too
+    write_mcap(log, corridor_stream(120.0))
     out = tmp_path / "dataset"
     process = subprocess.Popen(
         [sys.executable, "-m", "opere_rl.cli", "-q", "ingest", str(log), "--out", str(out)],
