@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from opere_mc_td_utils import world_seeds  # noqa: E402
+from opere_mc_td_utils import check_envs, world_seeds  # noqa: E402
 
 from opere_rl import keys  # noqa: E402
 from opere_rl.atomic import write_atomic  # noqa: E402
@@ -93,8 +93,7 @@ def true_values(cfg: DictConfig, policies: dict[str, CandidatePolicy], starts: l
 
 
 def check_config(cfg: DictConfig) -> None:
-    if cfg.env_name not in ("corridor", "room", "mine", "cave"):
-        raise OpereError(f"unknown environment {cfg.env_name!r}: choose from corridor, room, mine, cave", "env_name")
+    check_envs([cfg.env_name], "env_name")
     if min(cfg.worlds, cfg.episodes_per_world, cfg.truth_rollouts, cfg.processes) < 1:
         raise OpereError("worlds, episodes_per_world, truth_rollouts and processes must be >= 1", "config")
     unknown = sorted(set(cfg.methods) - set(METHODS))

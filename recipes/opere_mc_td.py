@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    budget, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
+    budget, check_envs, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
     exploration_fraction, fqe_loss, frontier_scorer, kth_plan, load, load_checkpoint, nearest_scorer,
     online_predictions, online_settings, pick_online_setting, predictor_scorer, q_scorer, q_state_values,
     regret_picks, replay_states, save_atomic, set_progress, stage_seed, target_scale,
@@ -339,9 +339,7 @@ class Run:
 
 
 def check_config(cfg: DictConfig) -> None:
-    unknown = set(cfg.envs) - {"corridor", "room", "mine", "cave"}
-    if unknown:
-        raise OpereError(f"unknown environments {sorted(unknown)}: choose from corridor, room, mine, cave", "envs")
+    check_envs(cfg.envs)
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
     counts = (cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.validation_episodes, cfg.data.test_episodes,

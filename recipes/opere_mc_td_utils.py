@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows
-from opere_rl.envs import ExplorationEnv, expert_choice
+from opere_rl.envs import GENERATORS, ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.value_planning import (
@@ -187,6 +187,13 @@ def _decode(obj: Any) -> Any:
 #: Where each split's procedural world seeds start within a run's block of seeds (see :func:`world_seeds`).
 SPLIT_OFFSETS = {"train": 0, "validation": 100, "test": 200}
 WORLDS_PER_RUN = 1000
+
+
+def check_envs(names, key: str = "envs") -> None:
+    """OpereError naming config ``key`` unless every name in ``names`` is a procedural world's."""
+    unknown = set(names) - set(GENERATORS)
+    if unknown:
+        raise OpereError(f"unknown environments {sorted(unknown)}: choose from {', '.join(GENERATORS)}", key)
 
 
 def world_seeds(seed: int, counts) -> dict[str, list[int]]:

@@ -24,14 +24,16 @@ from pathlib import Path
 
 import hydra
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from opere_mc_td_utils import replay_states, world_seeds  # noqa: E402
+from opere_mc_td_utils import check_envs, replay_states, world_seeds  # noqa: E402
 
 from opere_rl import keys  # noqa: E402
+from opere_rl.data import time_left  # noqa: E402
 from opere_rl.atomic import write_atomic  # noqa: E402
 from opere_rl.envs import ExplorationEnv, TargetPolicy, ground_truth_values  # noqa: E402
 from opere_rl.envs.rollout import candidate_policy, run_episode  # noqa: E402
@@ -52,7 +54,8 @@ def world_states(cfg: DictConfig, env_name: str, world_seed: int, bar: tqdm) -> 
     truth = ground_truth_values(env, [snapshots[t] for t in steps], target, cfg.rollouts, cfg.gamma,
                                 processes=cfg.processes, seed=world_seed, progress=False)
     bar.update(1)
-    return {"returns": returns[steps], "rollouts": truth.returns, "time_left": cfg.env.max_steps - np.array(steps)}
+    left = time_left(torch.tensor(steps), cfg.env.max_steps)[:, 0].numpy()
+    return {"returns": returns[steps], "rollouts": truth.returns, "time_left": left}
 
 
 def headroom_row(env_name: str, h: Headroom, states: int) -> str:
@@ -64,9 +67,7 @@ def run(cfg: DictConfig) -> None:
     if cfg.rollouts < 2 or cfg.worlds < 2 or cfg.stride < 1 or cfg.processes < 1:
         raise OpereError(f"need rollouts >= 2, worlds >= 2, stride >= 1 and processes >= 1, got {cfg.rollouts}, "
                          f"{cfg.worlds}, {cfg.stride} and {cfg.processes}", "config")
-    unknown = set(cfg.envs) - {"corridor", "room", "mine", "cave"}
-    if unknown:
-        raise OpereError(f"unknown environments {sorted(unknown)}: choose from corridor, room, mine, cave", "envs")
+    check_envs(cfg.envs)
     out, t0 = Path(cfg.output_dir), time.perf_counter()
     seeds = world_seeds(cfg.seed, {"train": 0, "validation": cfg.worlds, "test": 0})["validation"]
     rows, results = [], {}
