@@ -288,32 +288,46 @@ class Run:
             **{name: predictor_scorer(models[name], stride) for name in BASELINES},
         }
 
-    def closed_loop(self, models, world: str | int, online: dict):
-        """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online)."""
+    def planner_margins(self, models, train) -> dict[str, float]:
+        """Each learned planner's hysteresis in its own units: ``closed_loop.hysteresis`` × the std of its
+        state values over the training states (IS's and DICE's values are far off the returns' scale, and a
+        margin in the returns' units held one planner to nothing and another to everything)."""
+        values = {
+            "Ours": ensemble_predictions(models["Ours"], train)["value"],
+            "IS": ensemble_predictions(models["IS"], train)["value"],
+            "FQE": q_state_values(models["FQE"], train),
+            "DICE": q_state_values(models["DICE"], train),
+        }
+        return {method: self.cfg.closed_loop.hysteresis * float(v.double().std()) for method, v in values.items()}
+
+    def closed_loop(self, models, world: str | int, online: dict, margins: dict[str, float]):
+        """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online), the
+        learned planners with hysteresis ``margins`` and reconsidering a goal every ``closed_loop.replan_every``
+        cycles (Frontier and Nearest-frontier keep their goal themselves and plan every cycle)."""
         env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
         seed = stage_seed("closed_loop", self.seed)
-        margin = self.cfg.closed_loop.hysteresis * self.return_std
         out = {}
         with torch_threads(1):
             for method in PLANNERS:
                 adapter = self.adapter(models["Ours"], online) if method == "Ours" else None
                 scorer = value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
-                hysteresis = None if method in ("Frontier", "Nearest-frontier") else margin  # those keep their goal themselves
-                out[method] = closed_loop_mission(env, scorer, seed=seed, adapter=adapter, hysteresis=hysteresis,
-                                            desc=f"closed loop ({world}): {method}")
-        return out
+                learned = method in margins
+                out[method] = closed_loop_mission(env, scorer, seed=seed, adapter=adapter, hysteresis=margins.get(method),
+                                                  replan_every=self.cfg.closed_loop.replan_every if learned else 1,
+                                                  desc=f"closed loop ({world}): {method}")
+        return {**out, "hysteresis": margins}
 
     def run(self) -> dict:
         """All stages; returns this run's raw results."""
         started = time.perf_counter()
         sets = self.timed("data", self.datasets)
-        self.return_std = float(sets["train"].get(keys.MC_RETURN).std())  # the units of the planners' hysteresis
         models = self.timed("training", lambda: self.models(sets["train"], sets["validation"]))
         if rank() > 0:  # under torchrun the other ranks only help train
             return {}
         tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
         online = tuned["online"]
         episodes = episodes_of(sets["test"])
+        margins = functools.cache(lambda: self.planner_margins(models, sets["train"]))
         points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
         predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, online)))
         results = {
@@ -321,7 +335,8 @@ class Run:
             "tuning": tuned,
             "predictions": predictions,
             "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
-            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(models, self.worlds["test"][0], online))),
+            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(
+                models, self.worlds["test"][0], online, margins()))),
         }
         if "kth" in sets:
             kth_episodes = episodes_of(sets["kth"])
@@ -329,7 +344,7 @@ class Run:
             results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
                 "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], online)))
             results["kth_closed_loop"] = self.timed("closed loop", lambda: self.stage(
-                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", online)))
+                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", online, margins())))
         if self.cfg.ground_truth == "rollouts":
             results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(sets["test"], episodes)))
         results["seconds"] = {name: round(seconds, 1) for name, seconds in self.timings.items()}  # per stage (and model trained)
@@ -358,6 +373,8 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"online.lmbda must be a non-empty list of values in [0, 1], got {cfg.online.lmbda}", "online.lmbda")
     if not isinstance(cfg.online.window, int) or cfg.online.window < 2:
         raise OpereError(f"online.window must be an integer >= 2 (the TD(λ) window), got {cfg.online.window}", "online.window")
+    if not isinstance(cfg.closed_loop.replan_every, int) or cfg.closed_loop.replan_every < 1:
+        raise OpereError(f"closed_loop.replan_every must be an integer >= 1, got {cfg.closed_loop.replan_every}", "closed_loop.replan_every")
     if not 0 <= cfg.online.min_gain < 1:
         raise OpereError(f"online.min_gain must be in [0, 1), got {cfg.online.min_gain}", "online.min_gain")
 

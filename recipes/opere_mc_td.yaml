@@ -67,8 +67,8 @@ baselines:
   dice: bestdice
 
 regret:
-  per_episode: 3     # evenly spaced branching steps examined per test episode
-  rollouts: 6        # expert: rollouts of the target policy per candidate
+  per_episode: 4     # evenly spaced branching steps examined per test episode
+  rollouts: 8        # expert: rollouts of the target policy per candidate
   horizon: 15        # expert: steps per rollout
   min_margin: 0.02   # keep decisions where the expert's best beats the runner-up by this fraction
   gamma: ${data.gamma}
@@ -76,7 +76,8 @@ regret:
 
 closed_loop:
   steps: 60          # mission length (steps of 0.5 s), the same for every planner
-  hysteresis: 0.1    # learned planners keep their goal unless another scores this × the training returns' std higher (fixed a priori, not tuned)
+  hysteresis: 0.1    # learned planners keep their goal unless another scores this × the std of their own values on the training states higher (fixed a priori, not tuned)
+  replan_every: 4    # learned planners reconsider a goal they still pursue every this many cycles (2 m of driving; fixed a priori, not tuned)
 
 rollouts:            # only with ground_truth=rollouts
   stride: 10

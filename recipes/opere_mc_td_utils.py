@@ -574,9 +574,10 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
 
 
 def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
-                hysteresis: float | None = None, desc: str = "") -> dict[str, Any]:
+                        hysteresis: float | None = None, replan_every: int = 1, desc: str = "") -> dict[str, Any]:
     """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
-    (with ``hysteresis``, it keeps its current goal unless another scores that much higher:
+    (with ``hysteresis``, it keeps its current goal unless another scores that much higher; it reconsiders
+    a goal it pursues every ``replan_every`` cycles:
     :class:`~opere_rl.envs.value_planning.ValueGuidedPlanner`). Observations carry the mission's ``time_left``.
 
     With ``adapter``, its module adapts online on every real transition (TD(0)) and
@@ -592,7 +593,7 @@ def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapt
     path = [observation[keys.POSE][:2].copy()]
     if adapter is not None:
         adapter.reset()
-    planner = ValueGuidedPlanner(scorer, hysteresis)
+    planner = ValueGuidedPlanner(scorer, hysteresis, replan_every)
     for t in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
         action = planner(env, observation)
         next_observation, reward, terminated, truncated, info = env.step(action)

@@ -161,6 +161,25 @@ def test_tables_recomputed_from_the_saved_predictions(first_run: Path) -> None:
         assert claim["verdict"] == expected
 
 
+def test_learned_planners_hysteresis_is_in_their_own_units(first_run: Path) -> None:
+    """closed_loop.hysteresis × the std of each learned planner's own state values on the training states: for
+    Ours recomputed from its checkpoint and the training worlds' datasets; none for the planners that keep
+    their goal themselves; the same margins on the KTH plan."""
+    from opere_rl.data import load_dataset, with_time_left
+    from opere_rl.modules import make_value_ensemble
+
+    run = first_run / "runs" / "cave" / "seed_0"
+    loop, kth = (json.loads((run / name).read_text()) for name in ("closed_loop.json", "kth_closed_loop.json"))
+    assert set(loop["hysteresis"]) == {"IS", "FQE", "DICE", "Ours"} and loop["hysteresis"] == kth["hysteresis"]
+    assert all(math.isfinite(m) and m > 0 for m in loop["hysteresis"].values())
+    train = torch.cat([with_time_left(load_dataset(folder / "dataset").storage[:], 8) for folder in sorted(run.glob("train_w*"))])
+    ours = make_value_ensemble(2, horizon=8, hidden=16)
+    ours.load_state_dict(torch.load(run / "checkpoints" / "ours.pt", weights_only=True))
+    with torch.no_grad():
+        values = ours.eval()(train.select(*ours.in_keys).to_tensordict())["state_value"][:, 0].double()
+    assert loop["hysteresis"]["Ours"] == pytest.approx(0.1 * float(values.std()), rel=1e-4)
+
+
 def test_resume_reruns_only_unfinished_stages_to_the_same_results(first_run: Path) -> None:
     """An interrupted closed-loop stage is recomputed, every finished stage kept, the results unchanged. (That a
     fresh run with the same seed gives the same results is test_kill_resume's uninterrupted-against-resumed check.)"""
@@ -187,7 +206,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("override", [
     "online.lmbda=[1.5]", "online.lmbda=[]", "online.window=1", "online.min_gain=1.0", "online.anchor=[-1.0]",
-    "online.trainable=[encoders]", "online.lr=[-0.1]",
+    "online.trainable=[encoders]", "online.lr=[-0.1]", "closed_loop.replan_every=0",
 ])
 def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
     """check_config (what the recipe runs before anything else) on the recipe's YAML with one bad override."""

@@ -1,5 +1,5 @@
 """Planning with a learned value: score each candidate viewpoint by the value of the state it leads to,
-and go to the best one without dithering (hysteresis).
+and go to the best one without dithering (hysteresis, a planning period).
 
 A *scorer* maps the current observation (and, where it needs them, the states the candidates lead to,
 :func:`~opere_rl.envs.lookahead.env_candidate_states`) to one score per candidate. For a finite-horizon
@@ -105,23 +105,40 @@ def keep_or_switch(scores: np.ndarray, observation: dict, margin: float) -> int:
 
 class ValueGuidedPlanner:
     """Goes to the best-scored valid candidate of an :class:`ExplorationEnv`'s observation, keeping the
-    current goal unless another scores more than ``hysteresis`` higher (``None``: no hysteresis).
-    The env never offers a blacklisted viewpoint (its goal guards), so neither does the planner.
+    current goal unless another scores more than ``hysteresis`` higher (``None``: no hysteresis), and
+    reconsidering a goal it pursues only every ``replan_every`` cycles (a frontier explorer's planning
+    period): a goal reached or given up is replaced at once, but a scorer whose scores jump from cycle to
+    cycle cannot turn the robot on each. The env never offers a blacklisted viewpoint (its goal guards),
+    so neither does the planner. One planner per mission (or :meth:`reset` between missions).
 
     Examples:
-        planner = ValueGuidedPlanner(value_scorer(value, stride_m=env.speed_mps * env.step_dt_s), hysteresis=0.1)
+        planner = ValueGuidedPlanner(value_scorer(value, stride_m=env.speed_mps * env.step_dt_s), hysteresis=0.1, replan_every=4)
         action = planner(env, with_mission_time(observation, time_left))
     """
 
-    def __init__(self, scorer: Scorer, hysteresis: float | None = None):
+    def __init__(self, scorer: Scorer, hysteresis: float | None = None, replan_every: int = 1):
         if hysteresis is not None and hysteresis < 0:
             raise ValueError(f"hysteresis must be non-negative, got {hysteresis}")
+        if not isinstance(replan_every, int) or replan_every < 1:
+            raise ValueError(f"replan_every must be a positive integer, got {replan_every!r}")
         self.scorer = scorer
         self.hysteresis = hysteresis
+        self.replan_every = replan_every
+        self.since_planned = 0
+
+    def reset(self) -> None:
+        """Forget the planning period's count (a new mission)."""
+        self.since_planned = 0
 
     def __call__(self, env: ExplorationEnv, observation: dict) -> int:
+        mask = observation[keys.CANDIDATE_MASK]
+        current = np.flatnonzero(mask & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
+        self.since_planned += 1
+        if current.size and self.since_planned < self.replan_every:
+            return int(current[0])
+        self.since_planned = 0
         lookahead = env_candidate_states(env, observation) if self.scorer.needs_lookahead else None
         scores = self.scorer.score(observation, lookahead)
         if self.hysteresis is None:
-            return best_valid(scores, observation[keys.CANDIDATE_MASK])
+            return best_valid(scores, mask)
         return keep_or_switch(scores, observation, self.hysteresis)
