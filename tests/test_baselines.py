@@ -295,8 +295,10 @@ def test_dice_loss_terms_by_hand() -> None:
 # --- neural estimators through estimate -------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("method", "steps"), [("fqe", 2000), ("bestdice", 4000)])
+@pytest.mark.parametrize(("method", "steps"), [("fqe", 2000), ("bestdice", 4000), ("dr", 2000), ("wdr", 2000)])
 def test_neural_estimates_are_within_10_percent(method: str, steps: int) -> None:
+    """The neural estimators, dr and wdr around a neural FQE model of the target policy (no q_function given),
+    against the exact value by dynamic programming."""
     name = "random"
     mdp, (behaviour, target) = MDPS[name], POLICIES[name]
     data = sample_episodes(mdp, behaviour, 1000, seed=0)
@@ -305,6 +307,25 @@ def test_neural_estimates_are_within_10_percent(method: str, steps: int) -> None
     exact = exact_value(mdp, target)
     assert abs(result.value - exact) < 0.1 * exact, (result, exact)
     assert result.ci_low <= result.value <= result.ci_high and result.n_episodes == 1000
+
+
+def test_selection_fits_a_q_model_per_policy_for_doubly_robust_methods() -> None:
+    """select with neural dr/wdr and no q_function: each candidate's estimate comes from its own FQE model
+    (as estimate alone gives it, policy by policy) and lies within 10 % of its exact value."""
+    from opere_rl.ope import select
+
+    mdp, (behaviour, target) = MDPS["random"], POLICIES["random"]
+    data = sample_episodes(mdp, behaviour, 1000, seed=0)
+    policies = {"target": target, "behaviour": behaviour}
+    budget = NeuralTraining(steps=2000)
+    modules = {name: target_module(mdp, policy) for name, policy in policies.items()}
+    selection = select(data, modules, methods=("dr", "wdr"), gamma=mdp.gamma, neural=budget, n_bootstrap=20)
+    for method in ("dr", "wdr"):
+        for name, policy in policies.items():
+            alone = estimate(data, modules[name], method=method, gamma=mdp.gamma, neural=budget, n_bootstrap=20)
+            assert selection.estimates[method][name].value == alone.value
+            exact = exact_value(mdp, policy)
+            assert abs(alone.value - exact) < 0.1 * exact, (method, name, alone, exact)
 
 
 def test_neural_estimates_are_deterministic_by_seed() -> None:

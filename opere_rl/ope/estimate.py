@@ -37,6 +37,8 @@ OLD_LOG_PROB = "sample_log_prob"
 MEAN_METHODS = ("mc", "is", "pdis", "dr")  # and ``fqe`` from a given Q model
 WEIGHTED_METHODS = ("wis", "wpdis", "wdr")
 TABULAR_METHODS = ("fqe", "dualdice", "bestdice")
+#: The doubly robust methods: importance weights around a Q model of the target policy.
+MODEL_METHODS = ("dr", "wdr")
 METHODS = MEAN_METHODS + WEIGHTED_METHODS + TABULAR_METHODS
 
 #: A Q model for ``dr``/``wdr``: (observation [M, ...], action int64 [M]) -> Q(observation, action) [M] (or [M, 1]).
@@ -113,11 +115,12 @@ def estimate(
         confidence: coverage of the percentile interval.
         q_function: the Q model of ``dr``/``wdr`` and non-tabular ``fqe``:
             (observation [M, ...], action int64 [M]) -> Q [M]; called once on every
-            (step, action) pair it needs.
-        neural: the training budget of the neural ``fqe``/DICE estimators
-            (:class:`~opere_rl.ope.neural.NeuralTraining`: ``steps``, ``batch_size``,
-            ``lr``, ...); they read ``keys.observation`` (int64 indices, one-hot
-            encoded, or float features), ``keys.terminated`` and ``keys.next``.
+            (step, action) pair it needs. One model serves one target policy.
+        neural: the training budget of the neural ``fqe``/DICE estimators and, without
+            ``q_function``, of ``dr``/``wdr``'s Q model (an FQE MLP of this target policy,
+            trained on ``data``) (:class:`~opere_rl.ope.neural.NeuralTraining`: ``steps``,
+            ``batch_size``, ``lr``, ...); they read ``keys.observation`` (int64 indices,
+            one-hot encoded, or float features), ``keys.terminated`` and ``keys.next``.
         keys: the keys to read.
 
     The Q model of ``dr``/``wdr``/non-tabular ``fqe`` (given or trained), the
@@ -222,19 +225,19 @@ def _estimator(
     if method == "mc":
         return _mean(discounted_returns(pad_episodes(_column(data, keys.next_reward, torch.float64), lengths), gamma))
     probs = target_action_probs(target_policy, data, keys.action_probs)
-    if training is not None and not tabular and q_function is None and method in TABULAR_METHODS:
+    if training is not None and not tabular and q_function is None and method in (*TABULAR_METHODS, *MODEL_METHODS):
         next_probs = target_action_probs(target_policy, data.get(keys.next), keys.action_probs)
         steps, encoder = training_data(data, probs, next_probs, lengths, keys)
-        if method != "fqe":
+        if method in ("dualdice", "bestdice"):
             return dice_estimator(method, steps, lengths, gamma, training, seed), None
-        q_function = fit_fqe(steps, encoder, gamma, training, seed)
+        q_function = fit_fqe(steps, encoder, gamma, training, seed)  # fqe's direct method, dr's and wdr's model of this policy
     if method == "fqe" and not tabular:
         first = first_steps(lengths)
         return _mean(_model_values(data[first], probs[first], None, gamma, q_function, method, keys)[1])
     if method in TABULAR_METHODS:
         return _tabular_estimator(method, _table(data, target_policy, probs, lengths, keys), gamma), None
     model = None
-    if method in ("dr", "wdr"):
+    if method in MODEL_METHODS:
         table = _table(data, target_policy, probs, lengths, keys) if tabular and q_function is None else None
         model = tuple(pad_episodes(x, lengths) for x in _model_values(data, probs, table, gamma, q_function, method, keys))
     reward = pad_episodes(_column(data, keys.next_reward, torch.float64), lengths)
@@ -371,7 +374,7 @@ def _model_values(
     else:
         raise OpereError(
             f"{method} needs a Q model: pass q_function=(observation, action) -> Q values (e.g. a fitted "
-            "FQE network), tabular=True for int64 state-index observations (the tabular FQE Q) or, for fqe, "
+            "FQE network), tabular=True for int64 state-index observations (the tabular FQE Q) or "
             "neural=NeuralTraining(...) to train one"
         )
     return q_all.gather(-1, action[:, None]).squeeze(-1), (probs * q_all).sum(-1)
