@@ -28,14 +28,42 @@ from tensordict.utils import NestedKey
 
 from opere_rl import keys
 from opere_rl.errors import OpereError
+from opere_rl.mapping import MAP_COLOURS, map_classes
 
 TIME_ONLY = "Time-only"
 COVERAGE_ONLY = "Coverage-only"
+MAP_STATISTICS = "Map-statistics"
 
 #: Ridge strengths tried by :class:`CoverageOnlyPredictor`'s cross-validation (0: least squares).
 DEFAULT_ALPHAS = (0.0, 1e-3, 1e-2, 1e-1, 1.0, 1e1, 1e2, 1e3, 1e4, 1e5)
 
 FRONTIER_FEATURE = keys.CANDIDATE_FEATURES.index("frontier_cells")
+
+#: Outer radii of the map image's inner and middle rings, as fractions of its half-width (the outer ring takes the rest).
+MAP_RINGS = (1 / 3, 2 / 3)
+_FRONTIER_CLASS, _UNKNOWN_CLASS = list(MAP_COLOURS).index("frontier"), list(MAP_COLOURS).index("unknown")
+MAP_STATISTICS_NAMES = (*(f"map_{c}" for c in MAP_COLOURS), *(f"{c}_ring{i}" for c in ("frontier", "unknown") for i in range(3)))
+
+
+def map_statistics(map_image: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+    """float64 [N, 11]: what a robot-centred map image shows, without a learned encoder: the share of its pixels
+    in each class of :data:`~opere_rl.mapping.MAP_COLOURS` (5), then the frontier's and the unknown's share of
+    the pixels in an inner, a middle and an outer ring around the robot (:data:`MAP_RINGS`; 3 + 3), from
+    ``map_image`` uint8 [N, 3, M, M] (read ``chunk`` images at a time)."""
+    size = map_image.shape[-1]
+    centre = (size - 1) / 2
+    rows, cols = np.mgrid[:size, :size]
+    radius = np.hypot(rows - centre, cols - centre) / (size / 2)
+    ring = np.digitize(radius, MAP_RINGS)  # 0, 1, 2
+    ring_sizes = np.bincount(ring.ravel(), minlength=3)
+    parts = []
+    for start in range(0, map_image.shape[0], chunk):
+        classes = map_classes(map_image[start : start + chunk].cpu().numpy()).reshape(-1, size * size)
+        shares = np.stack([(classes == c).mean(1) for c in range(len(MAP_COLOURS))], axis=1)
+        rings = [np.stack([(classes[:, ring.ravel() == i] == c).sum(1) / ring_sizes[i] for i in range(3)], axis=1)
+                 for c in (_FRONTIER_CLASS, _UNKNOWN_CLASS)]
+        parts.append(np.concatenate([shares, *rings], axis=1))
+    return torch.from_numpy(np.concatenate(parts).astype(np.float64)) if parts else torch.zeros(0, len(MAP_STATISTICS_NAMES), dtype=torch.float64)
 
 
 def _column(data: TensorDictBase, key: NestedKey, trailing: tuple[int | None, ...]) -> np.ndarray:
@@ -212,7 +240,8 @@ class _Design:
 
 
 class CoverageOnlyPredictor:
-    """A small regression of the return on time and coverage counts, no images.
+    """A small regression of the return on time and coverage counts, no images (with ``map_statistics``,
+    also on the map image's class statistics: :class:`MapStatisticsPredictor`).
 
     Base features of a row (float64): ``step``, the coverage counts C(t), L(t),
     O(t) (``coverage`` [N, 3]), the frontier count (the sum of ``frontier_cells``
@@ -234,7 +263,10 @@ class CoverageOnlyPredictor:
     Args:
         time_left_key: a time-left key (float [N, 1]) to use as a feature; None: none.
         frontier: whether to use the frontier count (needs the candidate keys).
+        map_statistics: whether to add :func:`map_statistics` of ``map_image`` (11 columns).
         alphas: the ridge strengths to try (≥ 0; with one, no cross-validation).
+        folds: cross-validate over this many folds of episodes (episode i in fold i mod
+            ``folds``) instead of leaving out one episode at a time (None, the default).
     """
 
     name = COVERAGE_ONLY
@@ -244,14 +276,19 @@ class CoverageOnlyPredictor:
         *,
         time_left_key: NestedKey | None = None,
         frontier: bool = True,
+        map_statistics: bool = False,
         alphas: Sequence[float] = DEFAULT_ALPHAS,
+        folds: int | None = None,
         step_key: NestedKey = keys.STEP,
         return_key: NestedKey = keys.MC_RETURN,
         episode_key: NestedKey = keys.EPISODE,
     ):
         if not alphas or any(not np.isfinite(a) or a < 0 for a in alphas):
             raise ValueError(f"alphas must be finite and ≥ 0, at least one, got {list(alphas)}")
+        if folds is not None and folds < 2:
+            raise ValueError(f"folds must be at least 2 (or None: one fold per episode), got {folds}")
         self.time_left_key, self.frontier, self.alphas = time_left_key, frontier, tuple(float(a) for a in alphas)
+        self.map_statistics, self.folds = map_statistics, folds
         self.step_key, self.return_key, self.episode_key = step_key, return_key, episode_key
         self.alpha: float | None = None
         self.cv_errors: dict[float, float] = {}
@@ -265,6 +302,8 @@ class CoverageOnlyPredictor:
         names = ["step", *keys.COVERAGE_CHANNELS]
         if self.frontier:
             names.append("frontier_cells")
+        if self.map_statistics:
+            names.extend(MAP_STATISTICS_NAMES)
         if self.time_left_key is not None:
             names.append(str(self.time_left_key))
         return names
@@ -276,6 +315,10 @@ class CoverageOnlyPredictor:
             candidates = _column(data, keys.CANDIDATES, (None, keys.NUM_CANDIDATE_FEATURES))
             mask = _column(data, keys.CANDIDATE_MASK, candidates.shape[1:2])
             columns.append((candidates[..., FRONTIER_FEATURE] * mask).sum(axis=1, keepdims=True))
+        if self.map_statistics:
+            if keys.MAP_IMAGE not in data.keys():
+                raise OpereError(f"the data has no {keys.MAP_IMAGE!r} key (present: {sorted(map(str, data.keys()))})")
+            columns.append(map_statistics(data.get(keys.MAP_IMAGE)).numpy())
         if self.time_left_key is not None:
             columns.append(_column(data, self.time_left_key, ())[:, None])
         return torch.from_numpy(np.concatenate(columns, axis=1))
@@ -298,10 +341,12 @@ class CoverageOnlyPredictor:
         return self
 
     def cross_validate(self, base: torch.Tensor, target: torch.Tensor, episodes: torch.Tensor) -> dict[float, float]:
-        """Each strength's mean squared error over every row, each row predicted by a fit without its episode."""
+        """Each strength's mean squared error over every row, each row predicted by a fit without its episode
+        (with ``folds``, without the episodes of its fold: episode i in fold i mod ``folds``)."""
         squared = dict.fromkeys(self.alphas, 0.0)
-        for episode in range(int(episodes[-1]) + 1):
-            held = episodes == episode
+        fold = episodes if self.folds is None else episodes % self.folds
+        for held_fold in range(int(fold.max()) + 1):
+            held = fold == held_fold
             design = _Design(base[~held])
             train, test = design(base[~held]), design(base[held])
             for alpha, (weights, intercept) in zip(self.alphas, ridge_path(train, target[~held], self.alphas)):
@@ -313,6 +358,17 @@ class CoverageOnlyPredictor:
         if self.design is None:
             raise RuntimeError(f"{self.name}: call fit before predict")
         return self.design(self.base_features(data)) @ self.weights + self.intercept
+
+
+class MapStatisticsPredictor(CoverageOnlyPredictor):
+    """Coverage-only's regression with what the map image shows added (:func:`map_statistics`), no learned
+    encoder: how much of the return beyond time the map's class statistics explain. Keyword arguments as
+    :class:`CoverageOnlyPredictor`'s."""
+
+    name = MAP_STATISTICS
+
+    def __init__(self, **kwargs):
+        super().__init__(map_statistics=True, **kwargs)
 
 
 def fit_baselines(train: TensorDictBase, *, time_left_key: NestedKey | None = None) -> dict[str, TimeOnlyPredictor | CoverageOnlyPredictor]:

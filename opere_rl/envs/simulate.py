@@ -1,16 +1,20 @@
-"""Simulated episodes to disk: one ROS 2 MCAP log per episode, read back into an
-offline dataset exactly as a real log is (``opere-rl simulate`` and the recipes)."""
+"""Simulated episodes: to disk, one ROS 2 MCAP log per episode read back into an offline dataset exactly as
+a real log is (:func:`simulate_dataset`: ``opere-rl simulate`` and the recipes); or in memory, each in a
+procedural world of its own (:func:`simulate_in_worlds`: many worlds, cheaply)."""
 
 from __future__ import annotations
 
 import pickle
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
+
+from opere_rl import keys
 
 from opere_rl.atomic import atomic_folder
 from opere_rl.data import build_dataset
@@ -20,6 +24,7 @@ from opere_rl.envs.rollout import candidate_policy, run_episode
 from opere_rl.envs.workers import map_tasks
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import McapSensorWriter
+from opere_rl.rewards import mc_returns
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -107,3 +112,57 @@ def simulate_dataset(
         steps = len(buffer)
         del buffer
     return Simulation(tuple(out / "logs" / n for n in names), out / "dataset", steps, tuple(returns))
+
+
+@dataclass(frozen=True)
+class WorldEpisode:
+    """One episode of :func:`simulate_in_worlds`: ``policy`` (reset for a behaviour policy, its weights drawn)
+    in procedural world ``world_seed`` from ``env.reset(seed=seed)``."""
+
+    world_seed: int
+    policy: CandidatePolicy
+    seed: int
+
+
+@dataclass(frozen=True)
+class _WorldEpisodeRunner:
+    """Runs ``(index, WorldEpisode)`` tasks in a fresh env of each task's world."""
+
+    env_name: str
+    env_kwargs: dict = field(default_factory=dict)
+    gamma: float = 1.0
+    keep: tuple = ()
+
+    def run(self, task: tuple[int, WorldEpisode]) -> TensorDict:
+        index, episode = task
+        env = ExplorationEnv(self.env_name, world_seed=episode.world_seed, **self.env_kwargs)
+        trajectory = run_episode(env, candidate_policy(episode.policy), seed=episode.seed, episode=index)
+        trajectory.set(keys.MC_RETURN, mc_returns(trajectory.get((keys.NEXT, keys.REWARD)), trajectory.get((keys.NEXT, keys.DONE)), self.gamma))
+        return trajectory.select(*self.keep) if self.keep else trajectory
+
+
+def simulate_in_worlds(
+    env_name: str,
+    episodes: Sequence[WorldEpisode],
+    *,
+    env_kwargs: dict | None = None,
+    gamma: float = 1.0,
+    keep: Sequence[NestedKey] = (),
+    processes: int = 1,
+    progress: bool = True,
+) -> list[TensorDict]:
+    """Episode i of ``episodes``, each in its own ``ExplorationEnv(env_name, world_seed=..., **env_kwargs)``,
+    as a flat [T] trajectory in the key contract with ``episode`` = i and ``mc_return`` (discount ``gamma``);
+    only the ``keep`` keys where given. Nothing is written: the cheap way to many worlds (no MCAP round trip,
+    so not what a log reader gives: :func:`simulate_dataset` is). Each episode is a function of its task
+    alone, so ``processes`` > 1 (:mod:`opere_rl.envs.workers`) gives the same trajectories, in order."""
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    runner = (env_name, dict(env_kwargs or {}), float(gamma), tuple(keep))
+    tasks = list(enumerate(episodes))
+    with tqdm(total=len(tasks), desc=f"simulate {env_name} worlds", unit="episode", disable=not progress, leave=False) as bar:
+        out = []
+        for trajectory in map_tasks(_WorldEpisodeRunner, runner, tasks, min(processes, max(len(tasks), 1)), ordered=True):
+            out.append(trajectory)
+            bar.update()
+    return out

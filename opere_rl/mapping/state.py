@@ -30,6 +30,16 @@ MAP_COLOURS = {
 _PALETTE = np.array(list(MAP_COLOURS.values()), dtype=np.uint8).T.copy()  # [3, classes]
 
 
+def map_classes(image: np.ndarray) -> np.ndarray:
+    """int64 [..., M, M]: each pixel's index into :data:`MAP_COLOURS` (the nearest colour) of map images
+    uint8 [..., 3, M, M] (:func:`map_image`'s output, batched or not): the inverse of its palette."""
+    image = np.asarray(image)
+    if image.ndim < 3 or image.shape[-3] != 3:
+        raise ValueError(f"map images must be [..., 3, M, M], got {list(image.shape)}")
+    pixels = np.moveaxis(image, -3, -1).astype(np.int32)[..., None, :]  # [..., M, M, 1, 3]
+    return ((pixels - _PALETTE.T.astype(np.int32)) ** 2).sum(-1).argmin(-1)
+
+
 def cell_classes(grid: OccupancyGrid, view: LocalView, out: np.ndarray | None = None) -> np.ndarray:
     """uint8 [window]: each cell's index into :data:`MAP_COLOURS` in the view's window (written into ``out`` if given)."""
     log_odds = grid.log_odds[view.rows, view.cols]
