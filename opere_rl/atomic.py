@@ -12,6 +12,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -45,6 +46,13 @@ def write_atomic(path: str | PathLike, data: bytes | str, *, sync: bool = False)
         if sync:
             file.flush()
             os.fsync(file.fileno())
+
+
+def write_results(out: str | PathLike, results: dict, markdown: str) -> None:
+    """A recipe's ``out/results.json`` (``results``, indented; NaN allowed) and ``out/results.md``
+    (``markdown``), each through :func:`write_atomic`: a reader never finds half of either."""
+    write_atomic(Path(out) / "results.json", json.dumps(results, indent=2, allow_nan=True) + "\n")
+    write_atomic(Path(out) / "results.md", markdown)
 
 
 @contextlib.contextmanager

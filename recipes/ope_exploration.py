@@ -17,7 +17,6 @@ and ``figures/selection.png`` to ``output_dir``.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -28,19 +27,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from opere_mc_td_utils import check_envs, world_seeds  # noqa: E402
-
-from opere_rl import keys  # noqa: E402
-from opere_rl.atomic import write_atomic  # noqa: E402
-from opere_rl.envs import BehaviourPolicy, ExplorationEnv, FrontierPolicy, NearestFrontierPolicy, TargetPolicy, ground_truth_values  # noqa: E402
-from opere_rl.envs.policies import TARGET_WEIGHTS, CandidatePolicy, FrontierWeights, as_tensordict_module  # noqa: E402
-from opere_rl.envs.rollout import candidate_policy, run_episode  # noqa: E402
-from opere_rl.envs.simulate import episode_seed  # noqa: E402
-from opere_rl.errors import OpereError, run_command  # noqa: E402
-from opere_rl.ope import METHODS, OPEKeys, estimate_rows, metric_rows, plot_selection, select  # noqa: E402
-from opere_rl.ope.neural import NeuralTraining  # noqa: E402
+from opere_rl import keys
+from opere_rl.atomic import write_results
+from opere_rl.envs import BehaviourPolicy, ExplorationEnv, FrontierPolicy, NearestFrontierPolicy, TargetPolicy, ground_truth_values
+from opere_rl.envs.policies import TARGET_WEIGHTS, CandidatePolicy, FrontierWeights, as_tensordict_module
+from opere_rl.envs.rollout import candidate_policy, run_episode
+from opere_rl.envs.simulate import episode_seed
+from opere_rl.envs.splits import check_env_names, world_seeds
+from opere_rl.errors import OpereError, run_command
+from opere_rl.ope import METHODS, OPEKeys, estimate_rows, metric_rows, plot_selection, select
+from opere_rl.ope.neural import NeuralTraining
 
 
 def candidates() -> dict[str, CandidatePolicy]:
@@ -93,7 +89,7 @@ def true_values(cfg: DictConfig, policies: dict[str, CandidatePolicy], starts: l
 
 
 def check_config(cfg: DictConfig) -> None:
-    check_envs([cfg.env_name], "env_name")
+    check_env_names([cfg.env_name], "env_name")
     if min(cfg.worlds, cfg.episodes_per_world, cfg.truth_rollouts, cfg.processes) < 1:
         raise OpereError("worlds, episodes_per_world, truth_rollouts and processes must be >= 1", "config")
     unknown = sorted(set(cfg.methods) - set(METHODS))
@@ -148,8 +144,7 @@ def run(cfg: DictConfig) -> None:
         "figure": str(figure),
         "seconds": {"simulation": simulated_s, "all": seconds},
     }
-    write_atomic(out / "results.md", text)
-    write_atomic(out / "results.json", json.dumps(results, indent=2, allow_nan=True) + "\n")
+    write_results(out, results, text)
     print(f"done in {seconds:.0f} s (simulation {simulated_s:.0f} s); results in {out}")
 
 

@@ -30,17 +30,19 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    budget, check_envs, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
+    budget, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
     exploration_fraction, fqe_loss, frontier_scorer, kth_plan, load, load_checkpoint, nearest_scorer,
     online_predictions, online_settings, pick_online_setting, predictor_scorer, q_scorer, q_state_values,
-    regret_picks, replay_states, save_atomic, set_progress, stage_seed, target_scale,
-    train_dice, train_fqe, train_is, train_mc, with_target_probs, world_seeds,
+    regret_picks, save_atomic, set_progress, stage_seed, target_scale,
+    train_dice, train_fqe, train_is, train_mc, with_target_probs,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
 from opere_rl.data import episodes_of, load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
+from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed, simulate_dataset
+from opere_rl.envs.splits import check_env_names, world_seeds
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
@@ -77,7 +79,7 @@ def barrier() -> None:
 class Run:
     """One (environment, seed) run: its folder of stage outputs, each written atomically and reused when present.
 
-    Worlds are split (:func:`opere_mc_td_utils.world_seeds`): behaviour episodes on the training
+    Worlds are split (:func:`opere_rl.envs.splits.world_seeds`): behaviour episodes on the training
     worlds; validation worlds choose the epoch (early stopping) and the online learning rate;
     test worlds, never seen before, and one real KTH floor plan give every reported number.
     """
@@ -354,7 +356,7 @@ class Run:
 
 
 def check_config(cfg: DictConfig) -> None:
-    check_envs(cfg.envs)
+    check_env_names(cfg.envs)
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
     counts = (cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.validation_episodes, cfg.data.test_episodes,

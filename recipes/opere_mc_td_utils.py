@@ -24,12 +24,13 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows
-from opere_rl.envs import GENERATORS, ExplorationEnv, expert_choice
+from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.value_planning import (
     Scorer, ValueGuidedPlanner, best_valid, travel_steps, value_scorer, with_mission_time,
 )
+from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
@@ -183,26 +184,7 @@ def _decode(obj: Any) -> Any:
     return obj
 
 
-# ---- world splits ------------------------------------------------------------------------------
-#: Where each split's procedural world seeds start within a run's block of seeds (see :func:`world_seeds`).
-SPLIT_OFFSETS = {"train": 0, "validation": 100, "test": 200}
-WORLDS_PER_RUN = 1000
-
-
-def check_envs(names, key: str = "envs") -> None:
-    """OpereError naming config ``key`` unless every name in ``names`` is a procedural world's."""
-    unknown = set(names) - set(GENERATORS)
-    if unknown:
-        raise OpereError(f"unknown environments {sorted(unknown)}: choose from {', '.join(GENERATORS)}", key)
-
-
-def world_seeds(seed: int, counts) -> dict[str, list[int]]:
-    """The procedural world seeds of run ``seed``: ``counts.train`` training, ``counts.validation``
-    validation and ``counts.test`` test worlds, disjoint within the run and from every other run's
-    (run s draws from [1000 s, 1000 s + 1000)), so no test world is ever trained or tuned on."""
-    return {split: [WORLDS_PER_RUN * seed + offset + i for i in range(int(counts[split]))] for split, offset in SPLIT_OFFSETS.items()}
-
-
+# ---- shared data ------------------------------------------------------------------------------
 #: The project's shared data beside the checkout (``$OPERE_SHARED_DATA`` overrides).
 SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -506,19 +488,6 @@ def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, strid
 
 
 # ---- decision points and regret ------------------------------------------------------------------
-def replay_states(env: ExplorationEnv, seed: int, actions: torch.Tensor, steps: set[int]) -> dict[int, dict]:
-    """Snapshots of an episode at ``steps``, replayed from ``env.reset(seed=seed)`` with its logged ``actions``."""
-    env.reset(seed=seed)
-    states = {}
-    for t, action in enumerate(actions.tolist()):
-        if t in steps:
-            states[t] = env.get_state()
-        if t >= max(steps):
-            break
-        env.step(int(action))
-    return states
-
-
 def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: int, cfg, target: CandidatePolicy) -> list[dict]:
     """Branching decisions of the test episodes: evenly spaced inner steps with ≥ 2 valid candidates, kept
     where the expert's margin (best minus runner-up value, by rollouts of the target policy) is at

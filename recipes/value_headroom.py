@@ -3,7 +3,12 @@
 A learned value is judged against the Monte-Carlo return G of each test
 state, and with a fixed mission budget most of G is "how much time is left"
 (the time-only baseline). Part of what is left, Var(G | s), is the noise of
-the policy and no predictor of G from the state can remove it. Per
+the policy and no predictor of G from the state can remove it. The state is
+the simulator's whole state: the rollouts restart in the same world, whose
+unseen rooms and objects the robot has not observed, so the true value's
+error is a floor for a predictor that knew the world; one from the robot's
+observations has more noise to live with (``value_signal.py`` measures what
+observations give). Per
 environment, on ``worlds`` validation worlds: one target-policy episode each,
 ``rollouts`` further target-policy rollouts from every ``stride``-th state of
 it (exactly restored snapshots), then :func:`opere_rl.metrics.return_headroom`:
@@ -17,7 +22,6 @@ Writes ``results.json`` (the figures and every state's G, rollout returns, time 
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -28,18 +32,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from opere_mc_td_utils import check_envs, replay_states, world_seeds  # noqa: E402
-
-from opere_rl import keys  # noqa: E402
-from opere_rl.data import time_left  # noqa: E402
-from opere_rl.atomic import write_atomic  # noqa: E402
-from opere_rl.envs import ExplorationEnv, TargetPolicy, ground_truth_values  # noqa: E402
-from opere_rl.envs.rollout import candidate_policy, run_episode  # noqa: E402
-from opere_rl.errors import OpereError, run_command  # noqa: E402
-from opere_rl.metrics import Headroom, return_headroom  # noqa: E402
-from opere_rl.rewards import mc_returns  # noqa: E402
+from opere_rl import keys
+from opere_rl.data import time_left
+from opere_rl.atomic import write_results
+from opere_rl.envs import ExplorationEnv, TargetPolicy, ground_truth_values
+from opere_rl.envs.rollout import candidate_policy, replay_states, run_episode
+from opere_rl.envs.splits import check_env_names, world_seeds
+from opere_rl.errors import OpereError, run_command
+from opere_rl.metrics import Headroom, return_headroom
+from opere_rl.rewards import mc_returns
 
 
 def world_states(cfg: DictConfig, env_name: str, world_seed: int, bar: tqdm) -> dict[str, np.ndarray]:
@@ -67,7 +68,7 @@ def run(cfg: DictConfig) -> None:
     if cfg.rollouts < 2 or cfg.worlds < 2 or cfg.stride < 1 or cfg.processes < 1:
         raise OpereError(f"need rollouts >= 2, worlds >= 2, stride >= 1 and processes >= 1, got {cfg.rollouts}, "
                          f"{cfg.worlds}, {cfg.stride} and {cfg.processes}", "config")
-    check_envs(cfg.envs)
+    check_env_names(cfg.envs)
     out, t0 = Path(cfg.output_dir), time.perf_counter()
     seeds = world_seeds(cfg.seed, {"train": 0, "validation": cfg.worlds, "test": 0})["validation"]
     rows, results = [], {}
@@ -92,9 +93,7 @@ def run(cfg: DictConfig) -> None:
     ])
     print(text)
     seconds = time.perf_counter() - t0
-    write_atomic(out / "results.json", json.dumps({"config": OmegaConf.to_container(cfg, resolve=True), "headroom": results,
-                                                   "seconds": seconds}, indent=2) + "\n")
-    write_atomic(out / "results.md", text)
+    write_results(out, {"config": OmegaConf.to_container(cfg, resolve=True), "headroom": results, "seconds": seconds}, text)
     print(f"done in {seconds:.0f} s; results in {out}")
 
 

@@ -18,7 +18,6 @@ A gain whose interval holds 0 is "cannot tell". Writes ``results.json``, ``resul
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -27,18 +26,15 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from opere_mc_td_utils import WORLDS_PER_RUN, check_envs  # noqa: E402
-
-from opere_rl import keys  # noqa: E402
-from opere_rl.atomic import write_atomic  # noqa: E402
-from opere_rl.envs import BehaviourPolicy, TargetPolicy  # noqa: E402
-from opere_rl.envs.simulate import WorldEpisode, episode_seed, simulate_in_worlds  # noqa: E402
-from opere_rl.errors import OpereError, run_command  # noqa: E402
-from opere_rl.metrics import bootstrap_interval  # noqa: E402
-from opere_rl.plotting import signal_figure  # noqa: E402
-from opere_rl.predictors import TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor  # noqa: E402
+from opere_rl import keys
+from opere_rl.atomic import write_results
+from opere_rl.envs import BehaviourPolicy, TargetPolicy
+from opere_rl.envs.simulate import WorldEpisode, episode_seed, simulate_in_worlds
+from opere_rl.envs.splits import WORLDS_PER_RUN, check_env_names
+from opere_rl.errors import OpereError, run_command
+from opere_rl.metrics import bootstrap_interval
+from opere_rl.plotting import signal_figure
+from opere_rl.predictors import TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor
 
 #: What the predictors read; the rest of each trajectory (camera images above all) is dropped.
 KEEP = (keys.STEP, keys.EPISODE, keys.COVERAGE, keys.CANDIDATES, keys.CANDIDATE_MASK, keys.MAP_IMAGE, keys.MC_RETURN)
@@ -111,7 +107,7 @@ def cell(entry: dict) -> str:
 
 
 def check_config(cfg: DictConfig) -> None:
-    check_envs(cfg.envs)
+    check_env_names(cfg.envs)
     if min(cfg.subsets, default=0) < 2 or max(cfg.subsets) > cfg.train_worlds:
         raise OpereError(f"subsets must be training-world counts in [2, train_worlds={cfg.train_worlds}], got {list(cfg.subsets)}", "subsets")
     if cfg.test_worlds < 1 or cfg.test_episodes < 1 or cfg.processes < 1 or cfg.folds < 2 or cfg.n_bootstrap < 10:
@@ -149,9 +145,7 @@ def run(cfg: DictConfig) -> None:
     print(text)
     figure = signal_figure({env: {m: v for m, v in r.items() if m != TIME_ONLY} for env, r in results.items()}, out / "figures" / "value_signal.png")
     seconds = time.perf_counter() - t0
-    write_atomic(out / "results.json", json.dumps({"config": OmegaConf.to_container(cfg, resolve=True), "signal": results,
-                                                   "seconds": seconds}, indent=2) + "\n")
-    write_atomic(out / "results.md", text)
+    write_results(out, {"config": OmegaConf.to_container(cfg, resolve=True), "signal": results, "seconds": seconds}, text)
     print(f"done in {seconds:.0f} s; results in {out} (figure {figure.name})")
 
 

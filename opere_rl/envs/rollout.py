@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
+import torch
 from tensordict import TensorDict
 
 from opere_rl import keys
@@ -81,3 +82,16 @@ def _record(writer: McapSensorWriter | None, env: ExplorationEnv, offset: float)
 
     for message in env.messages:
         writer.write(replace(message, stamp=message.stamp + offset) if offset else message)
+
+
+def replay_states(env: ExplorationEnv, seed: int, actions: torch.Tensor, steps: set[int]) -> dict[int, dict]:
+    """Snapshots of an episode at ``steps``, replayed from ``env.reset(seed=seed)`` with its logged ``actions``."""
+    env.reset(seed=seed)
+    states = {}
+    for t, action in enumerate(actions.tolist()):
+        if t in steps:
+            states[t] = env.get_state()
+        if t >= max(steps):
+            break
+        env.step(int(action))
+    return states
