@@ -13,7 +13,7 @@ truth_rollouts: 4      # closed-loop rollouts of each candidate from each logged
 processes: 2           # rollout worker processes
 gamma: 0.99
 
-methods: [is, wis, pdis, wpdis, fqe, dualdice, bestdice]  # add dr, wdr to rank by them too (an FQE model per candidate: 2 more fits each)
+methods: [is, wis, pdis, wpdis, dr, wdr, fqe, dualdice, bestdice]  # dr, wdr: around an FQE model of each candidate
 neural:                # FQE and DICE networks on the candidate features
   steps: 1500
   batch_size: 128
