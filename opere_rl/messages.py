@@ -12,7 +12,7 @@ radians, distances metres, poses 2D in the world (odometry or map) frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator, Union
 
 import numpy as np
@@ -101,6 +101,37 @@ class PointCloud:
         azimuths = _column_azimuths(grid, finite)
         told = no_return & np.isfinite(azimuths)
         return cls(stamp, flat[in_band], frame_id, no_return_azimuths=azimuths[told])
+
+
+    def levelled(self, rotation: tuple[float, float, float, float], height_band: tuple[float, float]) -> PointCloud:
+        """The cloud of a sensor mounted tilted, turned level, then cut to ``height_band``: its points rotated
+        by the mount's roll and pitch (``rotation``, the sensor frame's quaternion x, y, z, w in the base
+        frame; its heading is kept, as :attr:`mount` carries it), then only those with
+        ``height_band[0] <= z <= height_band[1]`` (metres about the sensor, along gravity) kept. An
+        untilted mount leaves the points as they are, so the band is then the sensor frame's.
+
+        Examples:
+            >>> tilted = (0.0, np.sin(np.radians(10)), 0.0, np.cos(np.radians(10)))  # pitched 20° down
+            >>> ahead = np.array([[np.cos(np.radians(20)), 0.0, np.sin(np.radians(20))]], np.float32)  # 20° up: level in the base frame
+            >>> PointCloud(0.0, ahead).levelled(tilted, (-0.1, 0.1)).points.round(6)
+            array([[1., 0., 0.]], dtype=float32)
+        """
+        qx, qy, qz, qw = (float(v) for v in rotation)
+        norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not np.isfinite(norm) or norm < 1e-9:
+            raise ValueError(f"the mount's rotation must be a finite non-zero quaternion, got {rotation}")
+        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
+        matrix = np.array([
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+        ])
+        yaw = np.arctan2(matrix[1, 0], matrix[0, 0])
+        c, s = np.cos(yaw), np.sin(yaw)
+        level = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ matrix  # the base rotation less its heading
+        points = (np.asarray(self.points, dtype=np.float64).reshape(-1, 3) @ level.T).astype(np.float32)
+        keep = (points[:, 2] >= height_band[0]) & (points[:, 2] <= height_band[1])
+        return replace(self, points=points[keep])
 
 
 @dataclass(frozen=True)

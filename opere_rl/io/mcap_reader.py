@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import struct
 from os import PathLike
 from pathlib import Path
@@ -105,11 +106,13 @@ class _TfTree:
 
     def mount(self, frame: str) -> tuple[float, float, float]:
         """(x, y, yaw) of ``frame`` in ``base`` (a sensor's mount); zeros where TF does not link them."""
-        frames = self.chain(frame, self.base) if frame != self.base else None
-        if not frames:
-            return (0.0, 0.0, 0.0)
-        x, y, _, qx, qy, qz, qw = self.pose(frames)
+        x, y, _, qx, qy, qz, qw = self.in_base(frame)
         return (x, y, ros2_msgs.yaw_of(qx, qy, qz, qw))
+
+    def in_base(self, frame: str) -> tuple[float, ...]:
+        """The transform (tx, ty, tz, qx, qy, qz, qw) of ``frame`` in ``base``; the identity where TF does not link them."""
+        frames = self.chain(frame, self.base) if frame != self.base else None
+        return self.pose(frames) if frames else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
     def pose(self, frames: list[str]) -> tuple[float, ...]:
         """The transform root -> frame along ``frames`` (from :meth:`chain`)."""
@@ -166,8 +169,8 @@ class _StreamDecoder:
             decoder = self._tf_decoder(topic, static=role == "tf_static")
         else:
             codec = _CDR_CODECS[role, _full_type_name(schema.name)]
-            if codec is ros2_msgs.decode_point_cloud:
-                codec = functools.partial(codec, height_band=self._band)
+            if codec is ros2_msgs.decode_point_cloud:  # with TF, the band is cut once the cloud is level
+                codec = functools.partial(codec, height_band=(-math.inf, math.inf) if self._mounts else self._band)
             decoder = self._ordered(topic, codec)
         self._decoders[channel.id] = decoder
         return decoder
@@ -178,6 +181,8 @@ class _StreamDecoder:
         def decode(payload: bytes, stamp: float) -> SensorMessage:
             header_ns, message = codec(payload, stamp)
             self._check_order(topic, header_ns)
+            if self._mounts and isinstance(message, PointCloud):
+                message = message.levelled(self._tf.in_base(message.frame_id)[3:], self._band)  # a tilted 3D LiDAR
             if self._mounts and isinstance(message, (LaserScan, PointCloud)) and message.frame_id != self._tf.base:
                 message = dataclasses.replace(message, mount=self._tf.mount(message.frame_id))
             return message
@@ -257,7 +262,9 @@ def iter_sensor_stream(
 
     ``topics=None``: /scan and /odom, and each other topic of
     :data:`DEFAULT_TOPICS` the file has. PointCloud2 scans keep their finite
-    points with z in ``height_band`` (m, cloud frame). Reads one chunk at a
+    points with z in ``height_band`` (m, about the sensor; with a TF topic,
+    along gravity: a tilted mount's roll and pitch are undone first,
+    :meth:`~opere_rl.messages.PointCloud.levelled`). Reads one chunk at a
     time. Raises :class:`OpereError` (naming the file) for a missing, empty,
     foreign, truncated or corrupted file, a named topic it lacks, a topic of
     the wrong type, an undecodable message, or header stamps that go back on a
