@@ -1,6 +1,6 @@
 # Off-policy selection of exploration policies: `python recipes/ope_exploration.py [key=value ...]`.
-# The default (corridor, 12 behaviour episodes, 6 candidate policies × 48 truth rollouts) took 13 min on a 2-core CPU
-# shared with three other jobs (2026-12-17): simulation 520 s, the estimators the rest.
+# The default (corridor, 12 behaviour episodes, 6 candidate policies × 48 truth rollouts, 9 estimators) took 47 min on a 2-core CPU
+# shared with two other jobs (2026-12-17): simulation and truth 694 s, the estimators the rest.
 env_name: corridor
 env:                   # as opere_mc_td's defaults
   camera_size: 32
