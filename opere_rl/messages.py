@@ -102,13 +102,13 @@ class PointCloud:
         told = no_return & np.isfinite(azimuths)
         return cls(stamp, flat[in_band], frame_id, no_return_azimuths=azimuths[told])
 
-
     def levelled(self, rotation: tuple[float, float, float, float], height_band: tuple[float, float]) -> PointCloud:
         """The cloud of a sensor mounted tilted, turned level, then cut to ``height_band``: its points rotated
         by the mount's roll and pitch (``rotation``, the sensor frame's quaternion x, y, z, w in the base
         frame; its heading is kept, as :attr:`mount` carries it), then only those with
         ``height_band[0] <= z <= height_band[1]`` (metres about the sensor, along gravity) kept. An
-        untilted mount leaves the points as they are, so the band is then the sensor frame's.
+        untilted mount leaves the points as they are, so the band is then the sensor frame's. The
+        no-return azimuths are kept as they are (a column's azimuth moves little under a small tilt).
 
         Examples:
             >>> tilted = (0.0, np.sin(np.radians(10)), 0.0, np.cos(np.radians(10)))  # pitched 20° down

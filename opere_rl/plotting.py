@@ -31,7 +31,7 @@ METHOD_COLOURS = {
     "Nearest-frontier": "tab:olive",
     "Time-only": "tab:orange",
     "Coverage-only": "tab:cyan",
-    "Map-statistics": "tab:olive",
+    "Map-statistics": "darkgoldenrod",
 }
 
 

@@ -15,7 +15,6 @@ from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
 from opere_rl import keys
-
 from opere_rl.atomic import atomic_folder
 from opere_rl.data import build_dataset
 from opere_rl.envs.exploration import ExplorationEnv
