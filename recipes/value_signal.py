@@ -34,7 +34,9 @@ from opere_rl.envs.splits import WORLDS_PER_RUN, check_env_names
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import bootstrap_interval
 from opere_rl.plotting import signal_figure
-from opere_rl.predictors import TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor
+from opere_rl.predictors import (
+    COVERAGE_ONLY, MAP_STATISTICS, TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor,
+)
 
 #: What the predictors read; the rest of each trajectory (camera images above all) is dropped.
 KEEP = (keys.STEP, keys.EPISODE, keys.COVERAGE, keys.CANDIDATES, keys.CANDIDATE_MASK, keys.MAP_IMAGE, keys.MC_RETURN)
@@ -64,8 +66,8 @@ def episodes(cfg: DictConfig, env_name: str) -> tuple[list, list]:
 def predictors(folds: int) -> dict:
     return {
         TIME_ONLY: lambda: TimeOnlyPredictor(),
-        "Coverage-only": lambda: CoverageOnlyPredictor(folds=folds),
-        "Map-statistics": lambda: MapStatisticsPredictor(folds=folds),
+        COVERAGE_ONLY: lambda: CoverageOnlyPredictor(folds=folds),
+        MAP_STATISTICS: lambda: MapStatisticsPredictor(folds=folds),
     }
 
 

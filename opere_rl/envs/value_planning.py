@@ -92,14 +92,19 @@ def best_valid(scores: np.ndarray, mask: np.ndarray) -> int:
     return int(np.argmax(np.where(mask, scores, -np.inf)))
 
 
+def current_goal(observation: dict) -> int | None:
+    """The valid candidate that continues the goal being pursued (feature ``current_goal``), or None."""
+    current = np.flatnonzero(observation[keys.CANDIDATE_MASK] & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
+    return int(current[0]) if current.size else None
+
+
 def keep_or_switch(scores: np.ndarray, observation: dict, margin: float) -> int:
     """Hysteresis: the candidate that continues the current goal (feature ``current_goal``) unless the best
     valid one beats its score by more than ``margin``; the best valid one where no goal is being pursued."""
-    mask = observation[keys.CANDIDATE_MASK]
-    best = best_valid(scores, mask)
-    current = np.flatnonzero(mask & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
-    if current.size and scores[best] - scores[current[0]] <= margin:
-        return int(current[0])
+    best = best_valid(scores, observation[keys.CANDIDATE_MASK])
+    current = current_goal(observation)
+    if current is not None and scores[best] - scores[current] <= margin:
+        return current
     return best
 
 
@@ -131,14 +136,13 @@ class ValueGuidedPlanner:
         self.since_planned = 0
 
     def __call__(self, env: ExplorationEnv, observation: dict) -> int:
-        mask = observation[keys.CANDIDATE_MASK]
-        current = np.flatnonzero(mask & (observation[keys.CANDIDATES][:, CURRENT_GOAL] > 0.5))
+        current = current_goal(observation)
         self.since_planned += 1
-        if current.size and self.since_planned < self.replan_every:
-            return int(current[0])
+        if current is not None and self.since_planned < self.replan_every:
+            return current
         self.since_planned = 0
         lookahead = env_candidate_states(env, observation) if self.scorer.needs_lookahead else None
         scores = self.scorer.score(observation, lookahead)
         if self.hysteresis is None:
-            return best_valid(scores, mask)
+            return best_valid(scores, observation[keys.CANDIDATE_MASK])
         return keep_or_switch(scores, observation, self.hysteresis)

@@ -104,11 +104,6 @@ class _TfTree:
             frame = self.edges[frame][0]
         return frames
 
-    def mount(self, frame: str) -> tuple[float, float, float]:
-        """(x, y, yaw) of ``frame`` in ``base`` (a sensor's mount); zeros where TF does not link them."""
-        x, y, _, qx, qy, qz, qw = self.in_base(frame)
-        return (x, y, ros2_msgs.yaw_of(qx, qy, qz, qw))
-
     def in_base(self, frame: str) -> tuple[float, ...]:
         """The transform (tx, ty, tz, qx, qy, qz, qw) of ``frame`` in ``base``; the identity where TF does not link them."""
         frames = self.chain(frame, self.base) if frame != self.base else None
@@ -181,10 +176,12 @@ class _StreamDecoder:
         def decode(payload: bytes, stamp: float) -> SensorMessage:
             header_ns, message = codec(payload, stamp)
             self._check_order(topic, header_ns)
-            if self._mounts and isinstance(message, PointCloud):
-                message = message.levelled(self._tf.in_base(message.frame_id)[3:], self._band)  # a tilted 3D LiDAR
-            if self._mounts and isinstance(message, (LaserScan, PointCloud)) and message.frame_id != self._tf.base:
-                message = dataclasses.replace(message, mount=self._tf.mount(message.frame_id))
+            if self._mounts and isinstance(message, (LaserScan, PointCloud)):
+                x, y, _, *rotation = self._tf.in_base(message.frame_id)  # the identity in the base frame or unlinked
+                if isinstance(message, PointCloud):
+                    message = message.levelled(rotation, self._band)  # a tilted 3D LiDAR
+                if message.frame_id != self._tf.base:
+                    message = dataclasses.replace(message, mount=(x, y, ros2_msgs.yaw_of(*rotation)))
             return message
 
         return decode
