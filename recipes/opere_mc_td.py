@@ -30,31 +30,27 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    budget, closed_loop_mission, concat_datasets, decision_points, dice_loss, ensemble_predictions,
-    exploration_fraction, fqe_loss, frontier_scorer, kth_plan, load, load_checkpoint, nearest_scorer,
-    online_predictions, online_settings, pick_online_setting, predictor_scorer, q_scorer, q_state_values,
-    regret_picks, save_atomic, set_progress, stage_seed, target_scale,
+    CHECKPOINTS, RunFolder, barrier, budget, closed_loop_mission, concat_datasets, decision_points, ensemble_predictions,
+    epoch_logger, exploration_fraction, kth_plan, make_adapter, make_env, make_models, make_scorers, online_predictions,
+    online_settings, pick_online_setting, q_state_values, rank, regret_picks, save_atomic, stage_seed, target_scale,
     train_dice, train_fqe, train_is, train_mc, with_target_probs,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
 from opere_rl.data import episodes_of, load_dataset, with_time_left
-from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, World, ground_truth_values
+from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_truth_values
 from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed, simulate_dataset
 from opere_rl.envs.splits import check_env_names, world_seeds
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
-from opere_rl.modules import make_value_ensemble
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import fit_baselines
 from opere_rl.training import resolve_device, torch_threads
+from tensordict import TensorDictBase
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
-def rank() -> int:
-    """This process's rank under torchrun (0 without a process group)."""
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
 
 def start_distributed(cfg: DictConfig) -> None:
@@ -71,288 +67,213 @@ def start_distributed(cfg: DictConfig) -> None:
         cfg.progress = False
 
 
-def barrier() -> None:
-    if dist.is_available() and dist.is_initialized():
-        dist.barrier()
+# ---- the stages of one (environment, seed) run ---------------------------------------------------
+def simulated(cfg: DictConfig, folder: RunFolder, env: ExplorationEnv, part: str, policy, episodes: int,
+              sim_seed: int, target: TargetPolicy) -> TensorDictBase:
+    """The dataset [N] of ``episodes`` of ``policy`` in ``env``, simulated through MCAP logs into the run's
+    folder ``part`` (rank 0; reused where present), in memory, with the time left and the target's π."""
+    path = folder.path / part
+    if rank() == 0 and not path.exists():
+        simulate_dataset(env, policy, path, episodes=episodes, seed=sim_seed, gamma=cfg.data.gamma, progress=cfg.progress)
+    barrier()
+    data = with_time_left(load_dataset(path / "dataset").storage[:], cfg.env.max_steps)
+    return with_target_probs(data, target)
 
 
-class Run:
-    """One (environment, seed) run: its folder of stage outputs, each written atomically and reused when present.
+def datasets(cfg: DictConfig, folder: RunFolder, env, worlds: dict, target: TargetPolicy, with_kth: bool) -> dict:
+    """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
+    and, ``with_kth``, KTH (target policy, the run's real floor plan) datasets; ``env(world)`` makes a world's env."""
+    data, seed = cfg.data, folder.seed
+    train = [simulated(cfg, folder, env(world), f"train_w{world}", BehaviourPolicy(seed * 100 + i), data.train_episodes, seed, target)
+             for i, world in enumerate(worlds["train"])]
+    sets = {"train": concat_datasets(train)}
+    for part, count in (("validation", data.validation_episodes), ("test", data.test_episodes)):
+        sets[part] = concat_datasets([simulated(cfg, folder, env(world), f"{part}_w{world}", target, count, seed + TEST_SEED_OFFSET, target)
+                                      for world in worlds[part]])
+    if with_kth:
+        sets["kth"] = simulated(cfg, folder, env("kth"), "kth", target, cfg.kth.episodes, seed + TEST_SEED_OFFSET, target)
+    return sets
+
+
+def train_models(cfg: DictConfig, folder: RunFolder, train, validation, device: torch.device, logger: CSVLogger) -> dict:
+    """Every model by name, fitted on ``train`` (or loaded from its checkpoint): Ours and the single network on
+    MC returns with early stopping on ``validation`` (each curve saved before its checkpoint, so that a resumed
+    run that loads the checkpoint finds it), IS, FQE and DICE, and the image-free baselines."""
+    training, b = budget(cfg.train), cfg.baselines
+    seed = stage_seed(folder.env_name, folder.seed, "models")
+    curves = folder.validation_curves()  # an interrupted run's
+    log = functools.partial(epoch_logger, logger, folder.env_name, folder.seed)
+
+    def mc(name: str):
+        def fit(value):
+            curves[name] = train_mc(value, train, training, seed, log(name), f"{name} (MC)", validation, cfg.train.patience, cfg.progress)
+            if rank() == 0:
+                save_atomic(curves, folder.curves_path)
+        return fit
+
+    fits = {
+        "Ours": mc("Ours"),
+        "single network": mc("single network"),
+        "IS": lambda value: train_is(value, train, cfg.model, training, b, seed, log("IS"), cfg.progress),
+        "FQE": lambda loss: train_fqe(loss, train, training, seed, log("FQE"), cfg.progress),
+        "DICE": lambda loss: train_dice(loss, train, training, b, seed, log("DICE"), cfg.progress),
+    }
+    untrained = make_models(cfg.model, b, cfg.env.max_steps, seed, target_scale(train.get(keys.MC_RETURN)[:]), device)
+    models = {name: folder.fitted(CHECKPOINTS[name], module, fits[name], seed) for name, module in untrained.items()}
+    models.update(fit_baselines(train))
+    return models
+
+
+def adapter(cfg: DictConfig, value, setting: dict) -> OnlineTDAdapter:
+    return make_adapter(value, setting, cfg.online, cfg.data.gamma)
+
+
+def tuning(cfg: DictConfig, models: dict, validation, curves: dict[str, list[float]]) -> dict:
+    """The online setting (learning rate × trainable parameters × anchor × λ, :func:`opere_mc_td_utils.online_settings`)
+    with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
+    ``online.min_gain`` overall and is no worse on any episode, :func:`opere_mc_td_utils.pick_online_setting`),
+    with each setting's NRMSE (overall and per episode) and mean shift (the
+    mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs of the validation ``curves``."""
+    episodes, truth = episodes_of(validation), validation.get(keys.MC_RETURN)[:, 0]
+    lengths = [len(e) for e in episodes]
+    offline = ensemble_predictions(models["Ours"], validation)["value"]
+    scores, per_episode, shifts, settings = {}, {}, {}, online_settings(cfg.online)
+    with torch_threads(1):
+        for name, setting in settings.items():
+            value = online_predictions(adapter(cfg, models["Ours"], setting), episodes, f"validation: online {name}", progress=cfg.progress)["value"]
+            scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
+            per_episode[name] = [nrmse(v, t) for v, t in zip(value.split(lengths), truth.split(lengths))]
+    best = pick_online_setting(scores, cfg.online.min_gain, per_episode)
+    return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
+            "validation_nrmse_by_online_setting_and_episode": per_episode,
+            "validation_mean_shift_by_online_setting": shifts,
+            "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
+
+
+def predictions(cfg: DictConfig, models: dict, data, episodes, points, online: dict, stride_m: float) -> dict:
+    """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
+    and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
+    with torch_threads(1):
+        ours = online_predictions(adapter(cfg, models["Ours"], online), episodes, "Ours: online TD(0)", points, stride_m, cfg.progress)
+        single = online_predictions(adapter(cfg, models["single network"], online), episodes, "single network: online TD(0)", progress=cfg.progress)
+    offline = ensemble_predictions(models["Ours"], data)
+    return {
+        "truth": data.get(keys.MC_RETURN)[:, 0].clone(),
+        "x": torch.cat([exploration_fraction(e) for e in episodes]),
+        "episode": data.get(keys.EPISODE)[:].clone(),
+        "Ours": ours["value"], "Ours members": ours["members"], "Ours picks": ours["picks"],
+        "w/o TD": offline["value"], "w/o TD members": offline["members"],
+        "single network": single["value"],
+        "IS": ensemble_predictions(models["IS"], data)["value"],
+        "FQE": q_state_values(models["FQE"], data),
+        "DICE": q_state_values(models["DICE"], data),
+        **{name: models[name].predict(data).float() for name in BASELINES},
+    }
+
+
+def rollout_truth(cfg: DictConfig, env: ExplorationEnv, test, episodes, seed: int, target: TargetPolicy) -> dict:
+    """Rollout values of the target policy at every ``stride``-th test step (``ground_truth=rollouts``)."""
+    r = cfg.rollouts
+    values, steps = [], []
+    for index, episode in enumerate(episodes):
+        picks = set(range(0, episode.shape[0], r.stride))
+        states = replay_states(env, episode_seed(seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
+        truth = ground_truth_values(env, [states[t] for t in sorted(states)], target, r.n, cfg.data.gamma,
+                                    processes=r.processes, seed=stage_seed("gt", seed, index), progress=cfg.progress)
+        offset = int(torch.nonzero(test.get(keys.EPISODE)[:] == episode.get(keys.EPISODE)[0])[0])
+        steps += [offset + t for t in sorted(states)]
+        values += truth.mean.tolist()
+    return {"steps": steps, "values": values}
+
+
+def regret(scorers: dict, points, predictions: dict) -> dict:
+    """Each method's picks at the decision points, with the expert's and the logged planner's."""
+    picks = {"Frontier": [p["logged"] for p in points], "Ours": predictions["Ours picks"]}
+    for method in ("Nearest-frontier", "IS", "FQE", "DICE", *BASELINES):
+        picks[method] = regret_picks(points, scorers[method])
+    return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
+            "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
+
+
+def planner_margins(cfg: DictConfig, models: dict, train) -> dict[str, float]:
+    """Each learned planner's hysteresis in its own units: ``closed_loop.hysteresis`` × the std of its
+    state values over the training states (IS's and DICE's values are far off the returns' scale, and a
+    margin in the returns' units held one planner to nothing and another to everything)."""
+    values = {
+        "Ours": ensemble_predictions(models["Ours"], train)["value"],
+        "IS": ensemble_predictions(models["IS"], train)["value"],
+        "FQE": q_state_values(models["FQE"], train),
+        "DICE": q_state_values(models["DICE"], train),
+    }
+    return {method: cfg.closed_loop.hysteresis * float(v.double().std()) for method, v in values.items()}
+
+
+def closed_loop(cfg: DictConfig, models: dict, scorers: dict, env: ExplorationEnv, online: dict, margins: dict[str, float],
+                stride_m: float, seed: int, label: str) -> dict:
+    """Coverage over one mission per planner from the same start in ``env`` (world ``label``; Ours adapting online), the
+    learned planners with hysteresis ``margins`` and reconsidering a goal every ``closed_loop.replan_every``
+    cycles (Frontier and Nearest-frontier keep their goal themselves and plan every cycle)."""
+    out = {}
+    with torch_threads(1):
+        for method in PLANNERS:
+            online_adapter = adapter(cfg, models["Ours"], online) if method == "Ours" else None
+            scorer = value_scorer(online_adapter.module, stride_m) if online_adapter is not None else scorers[method]
+            learned = method in margins
+            out[method] = closed_loop_mission(env, scorer, seed=stage_seed("closed_loop", seed), adapter=online_adapter,
+                                              hysteresis=margins.get(method),
+                                              replan_every=cfg.closed_loop.replan_every if learned else 1,
+                                              desc=f"closed loop ({label}): {method}", progress=cfg.progress)
+    return {**out, "hysteresis": margins}
+
+
+def run(cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger) -> dict:
+    """One (environment, seed) run, every stage saved under ``runs/<env>/seed_<seed>`` and reused when present;
+    returns its raw results (``{}`` on ranks > 0 under torchrun, which only help train).
 
     Worlds are split (:func:`opere_rl.envs.splits.world_seeds`): behaviour episodes on the training
-    worlds; validation worlds choose the epoch (early stopping) and the online learning rate;
+    worlds; validation worlds choose the epoch (early stopping) and the online setting;
     test worlds, never seen before, and one real KTH floor plan give every reported number.
     """
+    started = time.perf_counter()
+    folder = RunFolder(Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}", env_name, seed)
+    worlds, plan, target = world_seeds(seed, cfg.worlds), kth_plan(cfg.kth, seed), TargetPolicy()
+    env = functools.partial(make_env, cfg.env, env_name, seed=seed, kth_plan=plan)
+    test_world = worlds["test"][0]  # hosts regret and closed loop
+    probe = env(test_world)
+    stride_m = probe.speed_mps * probe.step_dt_s  # metres a cycle: the baselines' travel time to a candidate
+    sets = folder.timed("data", lambda: datasets(cfg, folder, env, worlds, target, plan is not None))
+    models = folder.timed("training", lambda: train_models(cfg, folder, sets["train"], sets["validation"], resolve_device(cfg.device), logger))
+    if rank() > 0:
+        return {}
 
-    def __init__(self, cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger):
-        self.cfg, self.env_name, self.seed, self.logger = cfg, env_name, seed, logger
-        self.dir = Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}"
-        self.target = TargetPolicy()
-        self.timings: dict[str, float] = {}
-        self.worlds = world_seeds(seed, cfg.worlds)
-        self.kth_plan = kth_plan(cfg.kth, seed)
-        self.device = resolve_device(cfg.device)  # training, predictions and the online adapter
+    def stage(name: str, compute, timer: str):
+        return folder.timed(timer, lambda: folder.stage(name, compute))
 
-    def timed(self, name: str, compute):
-        started = time.perf_counter()
-        value = compute()
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - started
-        return value
-
-    def env(self, world: str | int, max_steps: int | None = None) -> ExplorationEnv:
-        """The environment of a procedural world seed (an int) or of the run's KTH plan ("kth")."""
-        e = self.cfg.env
-        common = dict(camera_size=e.camera_size, map_size=e.map_size, max_steps=max_steps or e.max_steps)
-        if world == "kth":
-            return ExplorationEnv(World.from_file(self.kth_plan), world_seed=self.seed, **common)
-        return ExplorationEnv(self.env_name, world_seed=int(world), **common)
-
-    def stage(self, name: str, compute):
-        """The stage's saved output, or ``compute()`` saved atomically first."""
-        path = self.dir / name
-        if path.exists():
-            return load(path)
-        torch.manual_seed(stage_seed(self.env_name, self.seed, name))
-        value = compute()
-        save_atomic(value, path)
-        return value
-
-    def log(self, method: str):
-        """The per-epoch CSV logging of one method's training (rank 0 only under torchrun)."""
-        if rank() > 0:
-            return None
-
-        def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
-            for k, v in metrics.items():
-                self.logger.log_scalar(f"{self.env_name}_seed{self.seed}_{method}_{k}", v, step=epoch)
-
-        return on_epoch
-
-    # ---- stages ----------------------------------------------------------------------------
-    def simulated(self, part: str, world: str | int, policy, episodes: int, sim_seed: int):
-        """The dataset [N] of ``episodes`` of ``policy`` in one world, simulated through MCAP logs (rank 0), in memory."""
-        folder = self.dir / part
-        if rank() == 0 and not folder.exists():
-            simulate_dataset(self.env(world), policy, folder, episodes=episodes, seed=sim_seed, gamma=self.cfg.data.gamma, progress=self.cfg.progress)
-        barrier()
-        data = with_time_left(load_dataset(folder / "dataset").storage[:], self.cfg.env.max_steps)
-        return with_target_probs(data, self.target)
-
-    def datasets(self) -> dict:
-        """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
-        and KTH (target policy, a real floor plan; absent where the data is) datasets."""
-        data, w = self.cfg.data, self.worlds
-        train = [self.simulated(f"train_w{world}", world, BehaviourPolicy(self.seed * 100 + i), data.train_episodes, self.seed)
-                 for i, world in enumerate(w["train"])]
-        sets = {"train": concat_datasets(train)}
-        for part, count in (("validation", data.validation_episodes), ("test", data.test_episodes)):
-            sets[part] = concat_datasets([self.simulated(f"{part}_w{world}", world, self.target, count, self.seed + TEST_SEED_OFFSET)
-                                            for world in w[part]])
-        if self.kth_plan is not None:
-            sets["kth"] = self.simulated("kth", "kth", self.target, self.cfg.kth.episodes, self.seed + TEST_SEED_OFFSET)
-        return sets
-
-    def models(self, train, validation):
-        cfg, training = self.cfg, budget(self.cfg.train)
-        seed = stage_seed(self.env_name, self.seed, "models")
-        curves = self.validation_curves()  # an interrupted run's
-
-        def fitted(name: str, build, fit):
-            module = build().to(self.device)
-            path = self.dir / "checkpoints" / f"{name}.pt"
-            if path.exists():
-                return load_checkpoint(module, path).eval()  # a damaged or foreign checkpoint is an OpereError naming it
-            torch.manual_seed(seed)
-            self.timed(f"training: {name}", lambda: fit(module))  # under torchrun every rank trains (DDP), rank 0 saves
-            if rank() == 0:
-                save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
-            return module.eval()
-
-        def mc(name: str):
-            def fit(v):
-                curves[name] = train_mc(v, train, training, seed, self.log(name), f"{name} (MC)", validation, cfg.train.patience)
-                if rank() == 0:  # before the checkpoint: a resumed run that loads the checkpoint finds the curve
-                    save_atomic(curves, self.curves_path)
-            return fit
-
-        m, b = cfg.model, cfg.baselines
-        horizon = cfg.env.max_steps if m.time_left else None  # None: the paper's image-only network
-        scale = target_scale(train.get(keys.MC_RETURN)[:])
-        models = {
-            "Ours": fitted("ours", lambda: make_value_ensemble(m.members, horizon=horizon, hidden=m.hidden, pretrained=m.pretrained, seed=seed), mc("Ours")),
-            "single network": fitted("single", lambda: make_value_ensemble(1, horizon=horizon, hidden=m.hidden, pretrained=m.pretrained, seed=seed), mc("single network")),
-            "IS": fitted("is", lambda: make_value_ensemble(m.members, hidden=m.hidden, pretrained=m.pretrained, seed=seed), lambda v: train_is(v, train, m, training, b, seed, self.log("IS"))),
-            "FQE": fitted("fqe", lambda: fqe_loss(m, b, seed, scale), lambda loss: train_fqe(loss, train, training, seed, self.log("FQE"))),
-            "DICE": fitted("dice", lambda: dice_loss(m, b, seed, scale), lambda loss: train_dice(loss, train, training, b, seed, self.log("DICE"))),
-        }
-        models.update(fit_baselines(train))
-        return models
-
-    @property
-    def curves_path(self) -> Path:
-        return self.dir / "checkpoints" / "validation_curves.json"
-
-    def validation_curves(self) -> dict[str, list[float]]:
-        """The validation NRMSE per epoch of each early-stopped model trained so far ({} before any)."""
-        return load(self.curves_path) if self.curves_path.exists() else {}
-
-    def adapter(self, value, setting: dict) -> OnlineTDAdapter:
-        """The online adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor", "lmbda"}):
-        TD(0), or TD(λ) over the latest ``online.window`` transitions where λ > 0."""
-        lmbda = setting.get("lmbda", 0.0)  # folders written before TD(λ) was tried hold TD(0) settings
-        return OnlineTDAdapter(value, lr=setting["lr"], gamma=self.cfg.data.gamma, updates_per_step=self.cfg.online.updates_per_step,
-                               trainable=setting["trainable"], anchor=setting["anchor"],
-                               window=self.cfg.online.window if lmbda > 0 else 1, lmbda=lmbda)
-
-    def tuning(self, models, validation) -> dict:
-        """The online setting (learning rate × trainable parameters × anchor × λ, :func:`opere_mc_td_utils.online_settings`)
-        with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
-        ``online.min_gain`` overall and is no worse on any episode, :func:`opere_mc_td_utils.pick_online_setting`),
-        with each setting's NRMSE (overall and per episode) and mean shift (the
-        mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs."""
-        episodes, truth = episodes_of(validation), validation.get(keys.MC_RETURN)[:, 0]
-        lengths = [len(e) for e in episodes]
-        offline = ensemble_predictions(models["Ours"], validation)["value"]
-        scores, per_episode, shifts, settings = {}, {}, {}, online_settings(self.cfg.online)
-        with torch_threads(1):
-            for name, setting in settings.items():
-                value = online_predictions(self.adapter(models["Ours"], setting), episodes, f"validation: online {name}")["value"]
-                scores[name], shifts[name] = nrmse(value, truth), float((value - offline).mean())
-                per_episode[name] = [nrmse(v, t) for v, t in zip(value.split(lengths), truth.split(lengths))]
-        curves = self.validation_curves()
-        best = pick_online_setting(scores, self.cfg.online.min_gain, per_episode)
-        return {"online": settings[best], "online_lr": settings[best]["lr"], "validation_nrmse_by_online_setting": scores,
-                "validation_nrmse_by_online_setting_and_episode": per_episode,
-                "validation_mean_shift_by_online_setting": shifts,
-                "epochs": {name: int(np.argmin(c)) for name, c in curves.items() if c}}  # 0: the time baseline alone
-
-    def decisions(self, episodes):
-        """The branching decision points of the test world's episodes, with the expert's choice (rollouts)."""
-        return decision_points(self.env(self.worlds["test"][0]), episodes, self.seed + TEST_SEED_OFFSET, self.cfg.regret, self.target)
-
-    def predictions(self, models, data, episodes, points, online: dict):
-        """V(s_t) of every method on every step of ``data`` (a test set), with the truth and the exploration %,
-        and Ours' picks at the decision points (made online, by θ' adapted up to that step)."""
-        with torch_threads(1):
-            ours = online_predictions(self.adapter(models["Ours"], online), episodes, "Ours: online TD(0)", points, self.stride_m)
-            single = online_predictions(self.adapter(models["single network"], online), episodes, "single network: online TD(0)")
-        offline = ensemble_predictions(models["Ours"], data)
-        return {
-            "truth": data.get(keys.MC_RETURN)[:, 0].clone(),
-            "x": torch.cat([exploration_fraction(e) for e in episodes]),
-            "episode": data.get(keys.EPISODE)[:].clone(),
-            "Ours": ours["value"], "Ours members": ours["members"], "Ours picks": ours["picks"],
-            "w/o TD": offline["value"], "w/o TD members": offline["members"],
-            "single network": single["value"],
-            "IS": ensemble_predictions(models["IS"], data)["value"],
-            "FQE": q_state_values(models["FQE"], data),
-            "DICE": q_state_values(models["DICE"], data),
-            **{name: models[name].predict(data).float() for name in BASELINES},
-        }
-
-    def rollout_truth(self, test, episodes):
-        """Rollout values of the target policy at every ``stride``-th test step (``ground_truth=rollouts``)."""
-        r = self.cfg.rollouts
-        env, values, steps = self.env(self.worlds["test"][0]), [], []
-        for index, episode in enumerate(episodes):
-            picks = set(range(0, episode.shape[0], r.stride))
-            states = replay_states(env, episode_seed(self.seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
-            truth = ground_truth_values(env, [states[t] for t in sorted(states)], self.target, r.n, self.cfg.data.gamma,
-                                        processes=r.processes, seed=stage_seed("gt", self.seed, index), progress=self.cfg.progress)
-            offset = int(torch.nonzero(test.get(keys.EPISODE)[:] == episode.get(keys.EPISODE)[0])[0])
-            steps += [offset + t for t in sorted(states)]
-            values += truth.mean.tolist()
-        return {"steps": steps, "values": values}
-
-    def regret(self, models, points, predictions):
-        """Each method's picks at the decision points, with the expert's and the logged planner's."""
-        scorers = self.scorers(models)
-        picks = {"Frontier": [p["logged"] for p in points], "Ours": predictions["Ours picks"]}
-        for method in ("Nearest-frontier", "IS", "FQE", "DICE", *BASELINES):
-            picks[method] = regret_picks(points, scorers[method])
-        return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
-                "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
-
-    @functools.cached_property
-    def stride_m(self) -> float:
-        """Metres the robot drives in one cycle (the baselines' travel time to a candidate)."""
-        env = self.env(self.worlds["test"][0])
-        return env.speed_mps * env.step_dt_s
-
-    def scorers(self, models):
-        stride = self.stride_m
-        return {
-            "Frontier": frontier_scorer(self.target),
-            "Nearest-frontier": nearest_scorer(),
-            "IS": value_scorer(models["IS"], stride),
-            "FQE": q_scorer(models["FQE"]),
-            "DICE": q_scorer(models["DICE"]),
-            **{name: predictor_scorer(models[name], stride) for name in BASELINES},
-        }
-
-    def planner_margins(self, models, train) -> dict[str, float]:
-        """Each learned planner's hysteresis in its own units: ``closed_loop.hysteresis`` × the std of its
-        state values over the training states (IS's and DICE's values are far off the returns' scale, and a
-        margin in the returns' units held one planner to nothing and another to everything)."""
-        values = {
-            "Ours": ensemble_predictions(models["Ours"], train)["value"],
-            "IS": ensemble_predictions(models["IS"], train)["value"],
-            "FQE": q_state_values(models["FQE"], train),
-            "DICE": q_state_values(models["DICE"], train),
-        }
-        return {method: self.cfg.closed_loop.hysteresis * float(v.double().std()) for method, v in values.items()}
-
-    def closed_loop(self, models, world: str | int, online: dict, margins: dict[str, float]):
-        """Coverage over one mission per planner from the same start in ``world`` (Ours adapting online), the
-        learned planners with hysteresis ``margins`` and reconsidering a goal every ``closed_loop.replan_every``
-        cycles (Frontier and Nearest-frontier keep their goal themselves and plan every cycle)."""
-        env, scorers = self.env(world, self.cfg.closed_loop.steps), self.scorers(models)
-        seed = stage_seed("closed_loop", self.seed)
-        out = {}
-        with torch_threads(1):
-            for method in PLANNERS:
-                adapter = self.adapter(models["Ours"], online) if method == "Ours" else None
-                scorer = value_scorer(adapter.module, self.stride_m) if adapter is not None else scorers[method]
-                learned = method in margins
-                out[method] = closed_loop_mission(env, scorer, seed=seed, adapter=adapter, hysteresis=margins.get(method),
-                                                  replan_every=self.cfg.closed_loop.replan_every if learned else 1,
-                                                  desc=f"closed loop ({world}): {method}")
-        return {**out, "hysteresis": margins}
-
-    def run(self) -> dict:
-        """All stages; returns this run's raw results."""
-        started = time.perf_counter()
-        sets = self.timed("data", self.datasets)
-        models = self.timed("training", lambda: self.models(sets["train"], sets["validation"]))
-        if rank() > 0:  # under torchrun the other ranks only help train
-            return {}
-        tuned = self.timed("tuning", lambda: self.stage("tuning.json", lambda: self.tuning(models, sets["validation"])))
-        online = tuned["online"]
-        episodes = episodes_of(sets["test"])
-        margins = functools.cache(lambda: self.planner_margins(models, sets["train"]))
-        points = self.timed("decisions", lambda: self.stage("decisions.pt", lambda: self.decisions(episodes)))
-        predictions = self.timed("predictions", lambda: self.stage("predictions.pt", lambda: self.predictions(models, sets["test"], episodes, points, online)))
-        results = {
-            "worlds": self.worlds,
-            "tuning": tuned,
-            "predictions": predictions,
-            "regret": self.timed("regret", lambda: self.stage("regret.json", lambda: self.regret(models, points, predictions))),
-            "closed_loop": self.timed("closed loop", lambda: self.stage("closed_loop.json", lambda: self.closed_loop(
-                models, self.worlds["test"][0], online, margins()))),
-        }
-        if "kth" in sets:
-            kth_episodes = episodes_of(sets["kth"])
-            results["kth_plan"] = Path(self.kth_plan).parent.name
-            results["kth_predictions"] = self.timed("predictions", lambda: self.stage(
-                "kth_predictions.pt", lambda: self.predictions(models, sets["kth"], kth_episodes, [], online)))
-            results["kth_closed_loop"] = self.timed("closed loop", lambda: self.stage(
-                "kth_closed_loop.json", lambda: self.closed_loop(models, "kth", online, margins())))
-        if self.cfg.ground_truth == "rollouts":
-            results["rollout_truth"] = self.timed("rollouts", lambda: self.stage("rollout_truth.json", lambda: self.rollout_truth(sets["test"], episodes)))
-        results["seconds"] = {name: round(seconds, 1) for name, seconds in self.timings.items()}  # per stage (and model trained)
-        print(f"[{self.env_name} seed {self.seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in self.timings.items())
-              + f"; {time.perf_counter() - started:.0f} s", flush=True)
-        return results
+    tuned = stage("tuning.json", lambda: tuning(cfg, models, sets["validation"], folder.validation_curves()), "tuning")
+    online, episodes, scorers = tuned["online"], episodes_of(sets["test"]), make_scorers(models, target, stride_m)
+    margins = functools.cache(lambda: planner_margins(cfg, models, sets["train"]))
+    points = stage("decisions.pt", lambda: decision_points(env(test_world), episodes, seed + TEST_SEED_OFFSET, cfg.regret, target, cfg.progress), "decisions")
+    test = stage("predictions.pt", lambda: predictions(cfg, models, sets["test"], episodes, points, online, stride_m), "predictions")
+    results = {
+        "worlds": worlds,
+        "tuning": tuned,
+        "predictions": test,
+        "regret": stage("regret.json", lambda: regret(scorers, points, test), "regret"),
+        "closed_loop": stage("closed_loop.json", lambda: closed_loop(
+            cfg, models, scorers, env(test_world, max_steps=cfg.closed_loop.steps), online, margins(), stride_m, seed, str(test_world)), "closed loop"),
+    }
+    if "kth" in sets:
+        results["kth_plan"] = Path(plan).parent.name
+        results["kth_predictions"] = stage("kth_predictions.pt", lambda: predictions(
+            cfg, models, sets["kth"], episodes_of(sets["kth"]), [], online, stride_m), "predictions")
+        results["kth_closed_loop"] = stage("kth_closed_loop.json", lambda: closed_loop(
+            cfg, models, scorers, env("kth", max_steps=cfg.closed_loop.steps), online, margins(), stride_m, seed, "kth"), "closed loop")
+    if cfg.ground_truth == "rollouts":
+        results["rollout_truth"] = stage("rollout_truth.json", lambda: rollout_truth(cfg, env(test_world), sets["test"], episodes, seed, target), "rollouts")
+    results["seconds"] = {name: round(seconds, 1) for name, seconds in folder.timings.items()}  # per stage (and model trained)
+    print(f"[{env_name} seed {seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in folder.timings.items())
+          + f"; {time.perf_counter() - started:.0f} s", flush=True)
+    return results
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -399,10 +320,9 @@ def run_one(config: dict, env_name: str, seed: int) -> dict:
     """One (environment, seed) run, in this process or a worker: its raw results."""
     cfg = OmegaConf.create(config)
     torch.set_num_threads(cfg.threads)
-    set_progress(cfg.progress)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     logger = CSVLogger(exp_name="logs", log_dir=str(Path(cfg.output_dir)))
-    return Run(cfg, env_name, seed, logger).run()
+    return run(cfg, env_name, seed, logger)
 
 
 def run_all(cfg: DictConfig) -> dict[str, list[dict]]:
@@ -428,7 +348,6 @@ def pipeline(cfg: DictConfig) -> None:
     started = time.perf_counter()
     check_config(cfg)
     start_distributed(cfg)
-    set_progress(cfg.progress)
     out = Path(cfg.output_dir)
     raw = run_all(cfg)
     if rank() > 0:

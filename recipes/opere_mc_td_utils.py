@@ -1,5 +1,7 @@
-"""Pieces of the OPERE recipe (``opere_mc_td.py``): building the models from the config, training
-each estimator, predicting on the test episodes, decision points and closed-loop runs.
+"""Pieces of the OPERE recipe (``opere_mc_td.py``), in TorchRL's ``sota-implementations`` shape: a run's
+folder of stage outputs (:class:`RunFolder`), the ``make_*`` factories (environments, models, online
+adapters, candidate scorers), training each estimator, predicting on the test episodes, decision
+points and closed-loop missions.
 
 Every function takes plain arguments (the config's sections) and the opere_rl
 library does the work; this file only wires it the way the paper's
@@ -11,20 +13,25 @@ from __future__ import annotations
 import io
 import json
 import os
+import time
 import zlib
 from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from tensordict import TensorDict, TensorDictBase
+from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from opere_rl import keys
 from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows
-from opere_rl.envs import ExplorationEnv, expert_choice
+from opere_rl.envs import ExplorationEnv, World, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.value_planning import (
@@ -35,14 +42,14 @@ from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
     MinEnsembleValue, candidate_score_module, eval_mode,
-    fit_time_baselines, set_output_scale,
+    fit_time_baselines, make_value_ensemble, set_output_scale,
 )
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import write_action_log_prob
 from opere_rl.objectives.fqe import fqe_state_value
 from opere_rl.metrics import nrmse, path_reversals, path_revisits
 from opere_rl.online import OnlineTDAdapter
-from opere_rl.predictors import CoverageOnlyPredictor, TimeOnlyPredictor
+from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.seeding import seeded
 from opere_rl.training import OfflineTraining, module_device, train_offline
 
@@ -50,17 +57,9 @@ IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
 
 
 # ---- bookkeeping ---------------------------------------------------------------------------
-#: Progress bars on (the recipe's ``progress`` setting; :func:`set_progress`).
-_PROGRESS = {"on": True}
-
-
-def set_progress(on: bool) -> None:
-    _PROGRESS["on"] = bool(on)
-
-
-def progress_bar(**kwargs) -> tqdm:
-    """A transient tqdm bar, shown unless progress is off."""
-    return tqdm(disable=not _PROGRESS["on"], leave=False, **kwargs)
+def progress_bar(progress: bool, **kwargs) -> tqdm:
+    """A transient tqdm bar, shown where ``progress`` is on (the recipe's ``progress`` setting)."""
+    return tqdm(disable=not progress, leave=False, **kwargs)
 
 
 def stage_seed(*parts: Any) -> int:
@@ -184,6 +183,79 @@ def _decode(obj: Any) -> Any:
     return obj
 
 
+# ---- a run's folder and the process group ---------------------------------------------------------
+def rank() -> int:
+    """This process's rank under torchrun (0 without a process group)."""
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def barrier() -> None:
+    """Wait for every rank (no-op without a process group)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+@dataclass
+class RunFolder:
+    """The folder ``path`` of one (environment, seed) run: stage outputs (:meth:`stage`) and checkpoints
+    (:meth:`fitted`), each written atomically and reused when present, and the seconds each took."""
+
+    path: Path
+    env_name: str
+    seed: int
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def timed(self, name: str, compute: Callable[[], Any]) -> Any:
+        """``compute()``, its seconds added to ``timings[name]``."""
+        started = time.perf_counter()
+        value = compute()
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - started
+        return value
+
+    def stage(self, name: str, compute: Callable[[], Any]) -> Any:
+        """The stage's saved output, or ``compute()`` (under the stage's own seed) saved atomically first."""
+        path = self.path / name
+        if path.exists():
+            return load(path)
+        torch.manual_seed(stage_seed(self.env_name, self.seed, name))
+        value = compute()
+        save_atomic(value, path)
+        return value
+
+    def fitted(self, name: str, module: torch.nn.Module, fit: Callable[[torch.nn.Module], Any], seed: int) -> torch.nn.Module:
+        """``module`` (eval mode) with the weights of its checkpoint ``checkpoints/<name>.pt``, or fitted by
+        ``fit(module)`` under ``seed`` first (timed as ``"training: <name>"``; under torchrun every rank
+        trains, rank 0 saves). A damaged or foreign checkpoint is an OpereError naming it."""
+        path = self.path / "checkpoints" / f"{name}.pt"
+        if path.exists():
+            return load_checkpoint(module, path).eval()
+        torch.manual_seed(seed)
+        self.timed(f"training: {name}", lambda: fit(module))
+        if rank() == 0:
+            save_atomic({k: v.cpu() for k, v in module.state_dict().items()}, path)
+        return module.eval()
+
+    @property
+    def curves_path(self) -> Path:
+        return self.path / "checkpoints" / "validation_curves.json"
+
+    def validation_curves(self) -> dict[str, list[float]]:
+        """The validation NRMSE per epoch of each early-stopped model trained so far ({} before any)."""
+        return load(self.curves_path) if self.curves_path.exists() else {}
+
+
+def epoch_logger(logger: CSVLogger, env_name: str, seed: int, method: str) -> Callable[[int, dict[str, float]], None] | None:
+    """The per-epoch CSV logging of one method's training (None on ranks > 0 under torchrun)."""
+    if rank() > 0:
+        return None
+
+    def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
+        for k, v in metrics.items():
+            logger.log_scalar(f"{env_name}_seed{seed}_{method}_{k}", v, step=epoch)
+
+    return on_epoch
+
+
 # ---- shared data ------------------------------------------------------------------------------
 #: The project's shared data beside the checkout (``$OPERE_SHARED_DATA`` overrides).
 SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -261,6 +333,62 @@ def pick_online_setting(scores: dict[str, float], min_gain: float, per_episode: 
     return min(passing, key=scores.get) if passing else "none"
 
 
+# ---- factories -------------------------------------------------------------------------------
+def make_env(env_cfg, env_name: str, world: str | int, *, seed: int, kth_plan: str | None = None,
+             max_steps: int | None = None) -> ExplorationEnv:
+    """The environment of a procedural world seed ``world`` (an int) of kind ``env_name``, or, for
+    ``world="kth"``, of the floor plan file ``kth_plan`` under world seed ``seed``; ``env_cfg``'s image
+    sizes and episode length (``max_steps`` overrides it)."""
+    common = dict(camera_size=env_cfg.camera_size, map_size=env_cfg.map_size, max_steps=max_steps or env_cfg.max_steps)
+    if world == "kth":
+        return ExplorationEnv(World.from_file(kth_plan), world_seed=seed, **common)
+    return ExplorationEnv(env_name, world_seed=int(world), **common)
+
+
+#: Each model's checkpoint name (``checkpoints/<name>.pt``).
+CHECKPOINTS = {"Ours": "ours", "single network": "single", "IS": "is", "FQE": "fqe", "DICE": "dice"}
+
+
+def make_models(model_cfg, baselines_cfg, max_steps: int, seed: int, scale: tuple[float, float],
+                device: torch.device) -> dict[str, torch.nn.Module]:
+    """The untrained models by name (:data:`CHECKPOINTS`), initialised under ``seed``, on ``device``: the
+    min-ensemble ("Ours"; finite-horizon over ``max_steps`` where ``model_cfg.time_left``), a single network
+    like it, IS's ensemble (image-only), and the FQE and DICE losses (their networks' outputs in ``scale``)."""
+    m = model_cfg
+    horizon = max_steps if m.time_left else None  # None: the paper's image-only network
+    common = dict(hidden=m.hidden, pretrained=m.pretrained, seed=seed)
+    models = {
+        "Ours": make_value_ensemble(m.members, horizon=horizon, **common),
+        "single network": make_value_ensemble(1, horizon=horizon, **common),
+        "IS": make_value_ensemble(m.members, **common),
+        "FQE": fqe_loss(m, baselines_cfg, seed, scale),
+        "DICE": dice_loss(m, baselines_cfg, seed, scale),
+    }
+    return {name: module.to(device) for name, module in models.items()}
+
+
+def make_adapter(value: MinEnsembleValue, setting: dict, online_cfg, gamma: float) -> OnlineTDAdapter:
+    """The online adapter of ``value`` under one online ``setting`` ({"lr", "trainable", "anchor", "lmbda"}:
+    :func:`online_settings`): TD(0), or TD(λ) over the latest ``online_cfg.window`` transitions where λ > 0."""
+    lmbda = setting.get("lmbda", 0.0)  # folders written before TD(λ) was tried hold TD(0) settings
+    return OnlineTDAdapter(value, lr=setting["lr"], gamma=gamma, updates_per_step=online_cfg.updates_per_step,
+                           trainable=setting["trainable"], anchor=setting["anchor"],
+                           window=online_cfg.window if lmbda > 0 else 1, lmbda=lmbda)
+
+
+def make_scorers(models: dict, target: CandidatePolicy, stride_m: float) -> dict[str, Scorer]:
+    """Candidate scorers by method: the frontier planners', the learned baselines' (IS's value at the state a
+    candidate leads to; FQE's and DICE's Q) and the image-free predictors' (``stride_m``: metres a cycle)."""
+    return {
+        "Frontier": frontier_scorer(target),
+        "Nearest-frontier": nearest_scorer(),
+        "IS": value_scorer(models["IS"], stride_m),
+        "FQE": q_scorer(models["FQE"]),
+        "DICE": q_scorer(models["DICE"]),
+        **{name: predictor_scorer(models[name], stride_m) for name in (TIME_ONLY, COVERAGE_ONLY)},
+    }
+
+
 def budget(train_cfg) -> OfflineTraining:
     return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr)
 
@@ -299,7 +427,7 @@ def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple,
 # ---- training --------------------------------------------------------------------------------
 def train_mc(
     value: MinEnsembleValue, data: TensorDictBase, training: OfflineTraining, seed: int, log, name: str,
-    validation: TensorDictBase | None = None, patience: int | None = None,
+    validation: TensorDictBase | None = None, patience: int | None = None, progress: bool = False,
 ) -> list[float]:
     """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units.
 
@@ -329,7 +457,7 @@ def train_mc(
 
     if validation is not None:
         score(0)
-    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=_PROGRESS["on"],
+    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=progress,
                   calibrate_each_epoch=validation is not None)
     if best:
         value.load_state_dict(best["state"])
@@ -342,14 +470,15 @@ def validation_nrmse(value: MinEnsembleValue, data: TensorDictBase) -> float:
     return nrmse(ensemble_predictions(value, data)["value"], data.get(keys.MC_RETURN)[:, 0])
 
 
-def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log) -> MinEnsembleValue:
+def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log,
+             progress: bool = False) -> MinEnsembleValue:
     """The IS baseline as OPERE ran it: clone π_B from the logged actions, then regress V on the
     per-decision importance-weighted returns G_t (``ISValueLoss``'s targets over whole episodes)."""
     behaviour = candidate_network(model_cfg, keys.LOGITS, seed, images=False)
     bc_training = OfflineTraining(epochs=cfg.bc_epochs, batch_size=training.batch_size, lr=cfg.bc_lr)
     train_offline(
         BehaviourCloningLoss(behaviour), data.select(keys.CANDIDATES, keys.CANDIDATE_MASK, keys.ACTION), bc_training,
-        seed=seed, desc="IS: clone π_B", progress=_PROGRESS["on"],
+        seed=seed, desc="IS: clone π_B", progress=progress,
     )
     cloned = data.copy()
     write_action_log_prob(behaviour, cloned)
@@ -358,7 +487,7 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
     set_output_scale(value, *target_scale(targets))
     loss = MCValueLoss(value)
     loss.set_keys(mc_return="is_return")
-    train_offline(loss, cloned, training, seed=seed, on_epoch=log, desc="IS", progress=_PROGRESS["on"])
+    train_offline(loss, cloned, training, seed=seed, on_epoch=log, desc="IS", progress=progress)
     return value.eval()
 
 
@@ -368,8 +497,8 @@ def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> FQELoss:
     return FQELoss(candidate_network(model_cfg, keys.ACTION_VALUE, seed, scale=scale), gamma=cfg.gamma, tau=cfg.fqe_tau)
 
 
-def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log) -> FQELoss:
-    train_offline(loss, data, training, seed=seed, after_step=loss.update_target, on_epoch=log, desc="FQE", progress=_PROGRESS["on"])
+def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log, progress: bool = False) -> FQELoss:
+    train_offline(loss, data, training, seed=seed, after_step=loss.update_target, on_epoch=log, desc="FQE", progress=progress)
     return loss.eval()
 
 
@@ -381,8 +510,8 @@ def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> DICELoss
     return DICELoss(nu, zeta, gamma=cfg.gamma, **DICE_VARIANTS[cfg.dice])
 
 
-def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, cfg, seed: int, log) -> DICELoss:
-    train_offline(loss, data, training, seed=seed, on_epoch=log, desc=f"DICE ({cfg.dice})", progress=_PROGRESS["on"])
+def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, cfg, seed: int, log, progress: bool = False) -> DICELoss:
+    train_offline(loss, data, training, seed=seed, on_epoch=log, desc=f"DICE ({cfg.dice})", progress=progress)
     return loss.eval()
 
 
@@ -404,7 +533,7 @@ def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tens
 
 
 def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase], desc: str, points: list[dict] = (),
-                       stride_m: float = 1.0) -> dict[str, Any]:
+                       stride_m: float = 1.0, progress: bool = False) -> dict[str, Any]:
     """Algorithm 2 on each test episode: predict V(s_t), then a TD(0) update on (s_t, r_t, s_{t+1});
     the adapter resets to the offline weights at each episode's start.
 
@@ -414,7 +543,7 @@ def online_predictions(adapter: OnlineTDAdapter, episodes: list[TensorDictBase],
     """
     wanted = {(p["episode"], p["step"]): i for i, p in enumerate(points)}
     values, members, picks = [], [], [None] * len(points)
-    with progress_bar(total=sum(e.shape[0] for e in episodes), desc=desc, unit="step") as bar:
+    with progress_bar(progress, total=sum(e.shape[0] for e in episodes), desc=desc, unit="step") as bar:
         for index, episode in enumerate(episodes):
             def before_step(t: int) -> None:
                 if (index, t) in wanted:
@@ -488,13 +617,14 @@ def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, strid
 
 
 # ---- decision points and regret ------------------------------------------------------------------
-def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: int, cfg, target: CandidatePolicy) -> list[dict]:
+def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: int, cfg, target: CandidatePolicy,
+                    progress: bool = False) -> list[dict]:
     """Branching decisions of the test episodes: evenly spaced inner steps with ≥ 2 valid candidates, kept
     where the expert's margin (best minus runner-up value, by rollouts of the target policy) is at
     least ``cfg.min_margin`` of the best value. Each keeps its snapshot's observation, the states its
     candidates lead to (known map only), the logged action and the expert's choice."""
     points = []
-    bar = progress_bar(total=len(episodes) * cfg.per_episode, desc="decision points", unit="point")
+    bar = progress_bar(progress, total=len(episodes) * cfg.per_episode, desc="decision points", unit="point")
     for index, episode in enumerate(episodes):
         mask = episode.get(keys.CANDIDATE_MASK)
         branching = torch.nonzero(mask.sum(-1) >= 2).squeeze(-1).tolist()
@@ -543,7 +673,7 @@ def transition(observation: dict, next_observation: dict, reward: float, termina
 
 
 def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
-                        hysteresis: float | None = None, replan_every: int = 1, desc: str = "") -> dict[str, Any]:
+                        hysteresis: float | None = None, replan_every: int = 1, desc: str = "", progress: bool = False) -> dict[str, Any]:
     """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
     (with ``hysteresis``, it keeps its current goal unless another scores that much higher; it reconsiders
     a goal it pursues every ``replan_every`` cycles:
@@ -563,7 +693,7 @@ def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapt
     if adapter is not None:
         adapter.reset()
     planner = ValueGuidedPlanner(scorer, hysteresis, replan_every)
-    for t in progress_bar(iterable=range(env.max_steps), desc=desc, unit="step"):
+    for t in progress_bar(progress, iterable=range(env.max_steps), desc=desc, unit="step"):
         action = planner(env, observation)
         next_observation, reward, terminated, truncated, info = env.step(action)
         next_observation = with_mission_time(next_observation, env.max_steps - t - 1)
