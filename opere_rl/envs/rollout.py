@@ -4,7 +4,8 @@ planner's decisions)."""
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -32,6 +33,48 @@ def candidate_policy(policy) -> Policy:
     return act
 
 
+@dataclass(frozen=True)
+class LiveStep:
+    """One step of a live episode: ``tick`` at s (its observation and the policy's decision), the
+    ``next_observation`` s', the end flags after it and ``stamp_s``, the env's clock at s' (seconds)."""
+
+    tick: Tick
+    next_observation: dict
+    terminated: bool
+    truncated: bool
+    stamp_s: float
+
+
+def live_steps(
+    env: ExplorationEnv,
+    policy: Policy,
+    *,
+    seed: int,
+    writer: McapSensorWriter | None = None,
+    time_offset_s: float = 0.0,
+) -> Iterator[LiveStep]:
+    """One episode from ``env.reset(seed=seed)`` until it terminates or truncates, each step yielded as
+    soon as it happens. The policy's generator is seeded from ``seed`` too, so the episode is a function
+    of ``seed``. With ``writer``, every sensor message and decision goes to it in time order (stamps
+    shifted by ``time_offset_s``), the step's messages before it is yielded."""
+    rng = np.random.default_rng([seed, 1])
+    observation, _ = env.reset(seed=seed)
+    _record(writer, env, time_offset_s)
+    stamp = 0.0
+    while True:
+        action, probs = policy(observation, rng)
+        decision = Decision(stamp + time_offset_s, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], action, probs)
+        if writer is not None:
+            writer.write(decision)
+        next_observation, _, terminated, truncated, info = env.step(action)
+        stamp = info["time_s"]
+        _record(writer, env, time_offset_s)
+        yield LiveStep(Tick(observation, decision), next_observation, bool(terminated), bool(truncated), stamp)
+        if terminated or truncated:
+            return
+        observation = next_observation
+
+
 def run_episode(
     env: ExplorationEnv,
     policy: Policy,
@@ -41,38 +84,27 @@ def run_episode(
     writer: McapSensorWriter | None = None,
     time_offset_s: float = 0.0,
 ) -> TensorDict:
-    """One episode from ``env.reset(seed=seed)`` until it terminates or truncates.
+    """One episode of :func:`live_steps`, whole.
 
-    The policy's generator is seeded from ``seed`` too, so the episode is a
-    function of ``seed``. With ``writer``, every sensor message and decision
-    goes to it (stamps shifted by ``time_offset_s``): reading that file back
-    with :func:`opere_rl.io.read_trajectory` gives this same trajectory.
+    With ``writer``, every sensor message and decision goes to it (stamps
+    shifted by ``time_offset_s``), and the episode's end as a last decision:
+    reading that file back with :func:`opere_rl.io.read_trajectory` gives this
+    same trajectory.
 
     Returns:
         the flat [T] trajectory in the key contract, with ``action``,
         ``action_log_prob`` and ``action_probs`` (the behaviour probabilities).
     """
-    rng = np.random.default_rng([seed, 1])
-    observation, _ = env.reset(seed=seed)
-    _record(writer, env, time_offset_s)
     ticks: list[Tick] = []
-    stamp = 0.0
-    while True:
-        action, probs = policy(observation, rng)
-        decision = Decision(stamp + time_offset_s, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], action, probs)
-        ticks.append(Tick(observation, decision))
-        if writer is not None:
-            writer.write(decision)
-        observation, _, terminated, truncated, info = env.step(action)
-        stamp = info["time_s"]
-        _record(writer, env, time_offset_s)
-        if terminated or truncated:
-            end = "terminated" if terminated else "truncated"
-            final = Decision(stamp + time_offset_s, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], -1, end=end)
-            ticks.append(Tick(observation, final))
-            if writer is not None:
-                writer.write(final)
-            return episode_tensordict(ticks, episode=episode, truncated=truncated, weights=env.reward_weights)
+    for step in live_steps(env, policy, seed=seed, writer=writer, time_offset_s=time_offset_s):
+        ticks.append(step.tick)
+    last = step.next_observation
+    end = "terminated" if step.terminated else "truncated"
+    final = Decision(step.stamp_s + time_offset_s, last[keys.CANDIDATES], last[keys.CANDIDATE_MASK], -1, end=end)
+    ticks.append(Tick(last, final))
+    if writer is not None:
+        writer.write(final)
+    return episode_tensordict(ticks, episode=episode, truncated=step.truncated, weights=env.reward_weights)
 
 
 def _record(writer: McapSensorWriter | None, env: ExplorationEnv, offset: float) -> None:

@@ -7,12 +7,11 @@ from __future__ import annotations
 from os import PathLike
 from typing import Iterator
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from opere_rl import keys
-from opere_rl.messages import Decision
+from opere_rl.envs.rollout import live_steps
 from opere_rl.io.trajectories import Tick, episode_tensordict
 
 
@@ -35,34 +34,21 @@ def log_transitions(path: str | PathLike, topics=None, **options) -> Iterator[Te
 
 def env_transitions(env, policy, *, seed: int, episode: int = 0) -> Iterator[TensorDictBase]:
     """A live episode of ``env`` (an ExplorationEnv) under ``policy`` (see
-    :data:`opere_rl.envs.rollout.Policy`), yielded one transition as soon as it happens.
+    :data:`opere_rl.envs.rollout.Policy`), yielded one transition as soon as it happens
+    (:func:`opere_rl.envs.rollout.live_steps`).
 
     The transitions equal the rows of :func:`opere_rl.envs.rollout.run_episode`
     with the same ``seed``.
     """
-    rng = np.random.default_rng([seed, 1])
-    observation, _ = env.reset(seed=seed)
-    step, stamp = 0, 0.0
-    while True:
-        action, probs = policy(observation, rng)
-        decision = Decision(stamp, observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK], action, probs)
-        next_observation, _, terminated, truncated, info = env.step(action)
-        stamp = info["time_s"]
+    for index, step in enumerate(live_steps(env, policy, seed=seed)):
         transition = episode_tensordict(
-            [Tick(observation, decision), Tick(next_observation, None)],
-            episode=episode,
-            truncated=truncated,
-            weights=env.reward_weights,
+            [step.tick, Tick(step.next_observation, None)], episode=episode, truncated=step.truncated, weights=env.reward_weights,
         )
-        transition[keys.STEP] = torch.tensor([step])
-        ended = bool(terminated or truncated)
-        transition[keys.NEXT, keys.DONE] = torch.tensor([[ended]])
-        transition[keys.NEXT, keys.TERMINATED] = torch.tensor([[bool(terminated)]])
-        transition[keys.NEXT, keys.TRUNCATED] = torch.tensor([[bool(truncated)]])
+        transition[keys.STEP] = torch.tensor([index])
+        transition[keys.NEXT, keys.DONE] = torch.tensor([[step.terminated or step.truncated]])
+        transition[keys.NEXT, keys.TERMINATED] = torch.tensor([[step.terminated]])
+        transition[keys.NEXT, keys.TRUNCATED] = torch.tensor([[step.truncated]])
         yield transition
-        if ended:
-            return
-        observation, step = next_observation, step + 1
 
 
 def stacked(transitions: Iterator[TensorDictBase]) -> TensorDict:
