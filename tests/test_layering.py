@@ -1,6 +1,6 @@
 """The package's import graph: every import goes down the layers of DESIGN.md (or stays in its own),
-no new import cycle between its modules, and no new private name imported from another module
-(issue 16's rules, which hold for every change).
+no new import cycle between its modules, and no new private name imported from another module, nor by
+the recipes and benchmarks (issue 16's rules, which hold for every change).
 
 The graph is read from the source (``ast``: every ``import``/``from … import`` of an ``opere_rl``
 module, at any depth of the file, ``TYPE_CHECKING`` blocks included). Tolerated exceptions would be
@@ -170,3 +170,25 @@ def test_no_new_private_import_across_modules() -> None:
         f"new private imports: {sorted(private - KNOWN_PRIVATE_IMPORTS)}; "
         f"gone (remove them from KNOWN_PRIVATE_IMPORTS): {sorted(KNOWN_PRIVATE_IMPORTS - private)}"
     )
+
+
+def private_imports_of_scripts(folder: Path) -> list[tuple[str, str, str]]:
+    """(script, module, name) of every private name a script in ``folder`` imports (from the package or
+    from another script)."""
+    found = []
+    for path in sorted(folder.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                found += [(path.name, node.module, alias.name) for alias in node.names
+                          if alias.name.startswith("_") and not alias.name.startswith("__")]
+    return found
+
+
+def test_recipes_and_benchmarks_import_no_private_name() -> None:
+    for folder in ("recipes", "benchmarks"):
+        assert private_imports_of_scripts(PACKAGE.parent / folder) == [], folder
+
+
+def test_the_script_check_finds_a_planted_private_import(tmp_path: Path) -> None:
+    (tmp_path / "recipe.py").write_text("from opere_rl.io.trajectories import _Tick, episode_tensordict\nfrom x import __version__\n")
+    assert private_imports_of_scripts(tmp_path) == [("recipe.py", "opere_rl.io.trajectories", "_Tick")]
