@@ -25,6 +25,7 @@ import hydra
 import torch
 import torch.distributed as dist
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
@@ -48,7 +49,6 @@ from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import fit_baselines
 from opere_rl.training import resolve_device, torch_threads
-from tensordict import TensorDictBase
 
 TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
 
@@ -125,6 +125,7 @@ def train_models(cfg: DictConfig, folder: RunFolder, train, validation, device: 
 
 
 def adapter(cfg: DictConfig, value, setting: dict) -> OnlineTDAdapter:
+    """The online adapter of ``value`` under ``setting``, with the config's online section and discount."""
     return make_adapter(value, setting, cfg.online, cfg.data.gamma)
 
 
