@@ -22,7 +22,8 @@ beams) with a FrontierPolicy:
   two processes against one (a shared machine gives less than 2);
 - with ``--against REV``: env steps/s of this checkout against a git revision
   (checked out in a temporary worktree), in alternating fresh processes, and
-  the ratio.
+  the ratio; the same for whole episodes logged to MCAP (``run_episode`` with a
+  writer, ``logged_episodes``).
 
 Prints and writes JSON, with the load average at the start and end (the
 machine may be shared: wall-clock rates fall with the load; steps per CPU
@@ -258,22 +259,35 @@ def bench_simulate(episodes: int, max_steps: int, repeats: int) -> dict[str, Any
     return result
 
 
-#: A child process's step loop: the library from the tree named first on sys.path, run_steps from here.
+#: A child process's loops: the library from the tree named first on sys.path, run_steps from here. The
+#: raw step loop, and whole episodes logged to MCAP (``run_episode`` with a writer: what simulate_dataset runs).
 _CHILD_STEPS = """
-import json, sys
+import json, sys, tempfile, time
+from pathlib import Path
 sys.path[:0] = [sys.argv[1], sys.argv[2]]
 import numpy as np, torch
 torch.set_num_threads(1)
 from bench_env import run_steps
 from opere_rl.envs import ExplorationEnv, FrontierPolicy
+from opere_rl.envs.rollout import candidate_policy, run_episode
+from opere_rl.io.mcap import McapSensorWriter
 steps, repeats = int(sys.argv[3]), int(sys.argv[4])
 env, policy = ExplorationEnv(), FrontierPolicy()
-print(json.dumps([steps / run_steps(env, policy, steps, np.random.default_rng(r))[0] for r in range(repeats)]))
+raw = [steps / run_steps(env, policy, steps, np.random.default_rng(r))[0] for r in range(repeats)]
+logged = []
+with tempfile.TemporaryDirectory() as folder:
+    for r in range(repeats):
+        episode_env, started = ExplorationEnv(max_steps=steps), time.perf_counter()
+        with McapSensorWriter(Path(folder) / f"{r}.mcap") as writer:
+            length = run_episode(episode_env, candidate_policy(policy), seed=r, writer=writer).shape[0]
+        logged.append(length / (time.perf_counter() - started))
+print(json.dumps({"raw": raw, "logged": logged}))
 """
 
 
-def _child_rates(tree: Path, steps: int, repeats: int) -> list[float]:
-    """Steps/s of ``repeats`` default step loops in a fresh process running the library of ``tree``."""
+def _child_rates(tree: Path, steps: int, repeats: int) -> dict[str, list[float]]:
+    """Steps/s of ``repeats`` default step loops (``raw``) and of ``repeats`` episodes logged to MCAP
+    (``logged``) in a fresh process running the library of ``tree``."""
     here = Path(__file__).resolve().parent
     result = subprocess.run([sys.executable, "-c", _CHILD_STEPS, str(tree), str(here), str(steps), str(repeats)],
                             cwd=tree, capture_output=True, text=True)
@@ -292,8 +306,8 @@ def _commit_of(revision: str) -> tuple[Path, str]:
 
 
 def bench_against(revision: str, steps: int, repeats: int, rounds: int) -> dict[str, Any]:
-    """Env steps/s of this checkout (as it is, uncommitted changes included) against a git
-    revision, in alternating fresh processes (``rounds`` each, ``repeats`` loops per process):
+    """Env steps/s (the raw step loop, and episodes logged to MCAP: ``logged_episodes``) of this checkout
+    (as it is, uncommitted changes included) against a git revision, in alternating fresh processes (``rounds`` each, ``repeats`` loops per process):
     the two share the machine's state of the moment, so their ratio is what this noisy machine
     can tell. The revision is checked out in a temporary git worktree, removed afterwards."""
     root, commit = _commit_of(revision)
@@ -301,22 +315,30 @@ def bench_against(revision: str, steps: int, repeats: int, rounds: int) -> dict[
         tree = Path(work) / "baseline"
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(tree), commit], capture_output=True, check=True)
         try:
-            baseline, candidate = [], []
+            baseline, candidate = {"raw": [], "logged": []}, {"raw": [], "logged": []}
             for _ in range(rounds):
-                baseline += _child_rates(tree, steps, repeats)
-                candidate += _child_rates(root, steps, repeats)
+                for rates, tree_of in ((baseline, tree), (candidate, root)):
+                    for loop, values in _child_rates(tree_of, steps, repeats).items():
+                        rates[loop] += values
         finally:
             subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(tree)], capture_output=True)
+
+    def compared(loop: str) -> dict[str, Any]:
+        return {
+            "baseline_steps_per_s": statistics.median(baseline[loop]),
+            "candidate_steps_per_s": statistics.median(candidate[loop]),
+            "ratio": statistics.median(candidate[loop]) / statistics.median(baseline[loop]),
+            "baseline_all": baseline[loop],
+            "candidate_all": candidate[loop],
+        }
+
     return {
         "baseline_revision": revision,
         "baseline_commit": commit,
         "steps": steps,
-        "loops_each": len(candidate),
-        "baseline_steps_per_s": statistics.median(baseline),
-        "candidate_steps_per_s": statistics.median(candidate),
-        "ratio": statistics.median(candidate) / statistics.median(baseline),
-        "baseline_all": baseline,
-        "candidate_all": candidate,
+        "loops_each": len(candidate["raw"]),
+        **compared("raw"),
+        "logged_episodes": compared("logged"),
     }
 
 
