@@ -17,7 +17,6 @@ and method) to ``output_dir``.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 import warnings
@@ -32,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import ope_gym_utils as U  # noqa: E402
 
-from opere_rl.atomic import write_atomic  # noqa: E402
+from opere_rl.atomic import write_results  # noqa: E402
 from opere_rl.ope import estimate_rows, metric_rows, plot_selection, select  # noqa: E402
 
 
@@ -88,8 +87,7 @@ def main(cfg: DictConfig) -> None:
         "metrics": {m: {k: vars(v) for k, v in per.items()} for m, per in selection.metrics.items()},
         "seconds": seconds,
     }
-    write_atomic(out / "results.md", text)
-    write_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_results(out, results, text)
 
 
 if __name__ == "__main__":
