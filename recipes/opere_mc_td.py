@@ -214,13 +214,13 @@ def closed_loop(cfg: DictConfig, models: dict, scorers: dict, env: ExplorationEn
     """Coverage over one mission per planner from the same start in ``env`` (world ``label``; Ours adapting online), the
     learned planners with hysteresis ``margins`` and reconsidering a goal every ``closed_loop.replan_every``
     cycles (Frontier and Nearest-frontier keep their goal themselves and plan every cycle)."""
-    out = {}
+    out, start_seed = {}, stage_seed("closed_loop", seed)
     with torch_threads(1):
         for method in PLANNERS:
             online_adapter = adapter(cfg, models["Ours"], online) if method == "Ours" else None
             scorer = value_scorer(online_adapter.module, stride_m) if online_adapter is not None else scorers[method]
             learned = method in margins
-            out[method] = closed_loop_mission(env, scorer, seed=stage_seed("closed_loop", seed), adapter=online_adapter,
+            out[method] = closed_loop_mission(env, scorer, seed=start_seed, adapter=online_adapter,
                                               hysteresis=margins.get(method),
                                               replan_every=cfg.closed_loop.replan_every if learned else 1,
                                               desc=f"closed loop ({label}): {method}", progress=cfg.progress)
