@@ -282,11 +282,14 @@ def fit_output_units(value: torch.nn.Module, data: TensorDictBase, target_key: s
     set_output_scale(value, *target_scale(targets))
 
 
-def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True, scale: tuple[float, float] | None = None):
-    """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits), outputs in ``scale`` units."""
+def candidate_network(model_cfg, out_key: str, seed: int, *, images: bool = True, scale: tuple[float, float] | None = None,
+                      horizon: int | None = None):
+    """Per-candidate scores [..., K] (FQE's Q, DICE's ν and ζ, a cloned policy's logits), outputs in ``scale`` units;
+    finite-horizon over ``horizon`` steps where given (reads ``time_left``; fit its units with :func:`fit_output_units`)."""
     with seeded(seed):
         module = candidate_score_module(
-            out_key, inputs=IMAGE_KEYS if images else (), hidden=model_cfg.hidden, pretrained=model_cfg.pretrained
+            out_key, inputs=IMAGE_KEYS if images else (), hidden=model_cfg.hidden, pretrained=model_cfg.pretrained,
+            horizon=horizon,
         )
     if scale is not None:
         set_output_scale(module, *scale)
@@ -353,7 +356,8 @@ def make_models(model_cfg, baselines_cfg, max_steps: int, seed: int, scale: tupl
                 device: torch.device) -> dict[str, torch.nn.Module]:
     """The untrained models by name (:data:`CHECKPOINTS`), initialised under ``seed``, on ``device``: the
     min-ensemble ("Ours"; finite-horizon over ``max_steps`` where ``model_cfg.time_left``), a single network
-    like it, IS's ensemble (image-only), and the FQE and DICE losses (their networks' outputs in ``scale``)."""
+    like it, IS's ensemble (image-only), and the FQE and DICE losses (their networks' outputs in ``scale``;
+    FQE's Q finite-horizon like Ours)."""
     m = model_cfg
     horizon = max_steps if m.time_left else None  # None: the paper's image-only network
     common = dict(hidden=m.hidden, pretrained=m.pretrained, seed=seed)
@@ -361,7 +365,7 @@ def make_models(model_cfg, baselines_cfg, max_steps: int, seed: int, scale: tupl
         "Ours": make_value_ensemble(m.members, horizon=horizon, **common),
         "single network": make_value_ensemble(1, horizon=horizon, **common),
         "IS": make_value_ensemble(m.members, **common),
-        "FQE": fqe_loss(m, baselines_cfg, seed, scale),
+        "FQE": fqe_loss(m, baselines_cfg, seed, scale, horizon),
         "DICE": dice_loss(m, baselines_cfg, seed, scale),
     }
     return {name: module.to(device) for name, module in models.items()}
@@ -491,13 +495,20 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
     return value.eval()
 
 
-def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> FQELoss:
-    """FQE with a per-candidate Q network (same encoders as the value ensemble, outputs in ``scale``
-    units: the MC returns'); its state dict is the checkpoint."""
-    return FQELoss(candidate_network(model_cfg, keys.ACTION_VALUE, seed, scale=scale), gamma=cfg.gamma, tau=cfg.fqe_tau)
+def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float], horizon: int | None = None) -> FQELoss:
+    """FQE with a per-candidate Q network (same encoders as the value ensemble); with a mission budget of
+    ``horizon`` steps a finite-horizon Q(s, a, τ) = b(τ) + residual, 0 with no time left (its units fitted by
+    :func:`train_fqe`), else outputs in ``scale`` units (the MC returns'). Its state dict is the checkpoint."""
+    network = candidate_network(model_cfg, keys.ACTION_VALUE, seed, scale=None if horizon else scale, horizon=horizon)
+    return FQELoss(network, gamma=cfg.gamma, tau=cfg.fqe_tau)
 
 
 def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log, progress: bool = False) -> FQELoss:
+    """FQE's regression on ``data``; a finite-horizon Q first gets its b(τ) and residual units from ``data``'s
+    MC returns (:func:`fit_output_units`), in the target network too, so that it starts as Time-only."""
+    if keys.TIME_LEFT in loss.q_network.in_keys:
+        fit_output_units(loss.q_network, data)
+        loss.target_q_network_params.data.update_(loss.q_network_params.data)
     train_offline(loss, data, training, seed=seed, after_step=loss.update_target, on_epoch=log, desc="FQE", progress=progress)
     return loss.eval()
 
@@ -528,7 +539,7 @@ def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tens
     params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
     out_key = keys.ACTION_VALUE if isinstance(loss, FQELoss) else keys.DICE_NU
     with params.to_module(network):
-        q = batched_eval(network, data.select(*IMAGE_KEYS, keys.CANDIDATES), (out_key,)).get(out_key)
+        q = batched_eval(network, data.select(*network.in_keys), (out_key,)).get(out_key)
     return fqe_state_value(q, data.get(keys.TARGET_ACTION_PROBS), data.get(keys.CANDIDATE_MASK)[:])[:, 0]
 
 
@@ -573,13 +584,14 @@ def concat_datasets(parts: list[TensorDictBase]) -> TensorDict:
 
 # ---- decisions: candidate scores ---------------------------------------------------------------
 def q_scorer(loss: FQELoss | DICELoss) -> Scorer:
-    """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s."""
+    """Scores = Q(s, a_k) (FQE's Q network, DICE's ν): the value of going to candidate k from s (a finite-horizon
+    Q with the observation's ``time_left``: :func:`~opere_rl.envs.value_planning.with_mission_time`)."""
     network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
     params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
     out_key = keys.ACTION_VALUE if isinstance(loss, FQELoss) else keys.DICE_NU
 
     def score(observation: dict, lookahead: dict) -> np.ndarray:
-        batch = TensorDict({k: torch.from_numpy(observation[k])[None] for k in (*IMAGE_KEYS, keys.CANDIDATES)}, batch_size=[1])
+        batch = TensorDict({k: torch.as_tensor(observation[k])[None] for k in network.in_keys}, batch_size=[1])
         with torch.inference_mode(), params.to_module(network), eval_mode(network):
             return network(batch.to(module_device(network))).get(out_key)[0].cpu().numpy()
 

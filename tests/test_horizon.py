@@ -1,18 +1,25 @@
 """The finite-horizon value: time left from the step counter, the time baseline b(τ), the default
 MobileNetV3 network b(τ) + residual (exactly b untrained, exactly 0 with no time left), inside
-TorchRL's TD(0) estimator at a truncated mission end, and the divergence guard's band around b."""
+TorchRL's TD(0) estimator at a truncated mission end, and the divergence guard's band around b; the
+finite-horizon Q alike, inside FQE: its targets by hand and its fit of an off-policy Q^π against
+backward induction."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.objectives.value import TD0Estimator
 
 from opere_rl import keys
 from opere_rl.data import with_time_left
 from opere_rl.errors import OpereError
-from opere_rl.modules import FiniteHorizonValueNet, MinEnsembleValue, TimeBaseline, fit_time_baselines, time_baseline_of
+from opere_rl.modules import (
+    FiniteHorizonCandidateNet, FiniteHorizonValueNet, MinEnsembleValue, TimeBaseline, candidate_score_module,
+    fit_time_baselines, time_baseline_of,
+)
+from opere_rl.objectives import FQELoss
 from opere_rl.online.guard import ValueBand
 
 HORIZON = 6
@@ -160,3 +167,93 @@ def test_make_value_ensemble_is_the_hand_built_ensemble_and_leaves_the_global_rn
     assert image_only.in_keys == [keys.MAP_IMAGE] and isinstance(image_only.members[0], DualEncoderValueNet)
     td = TensorDict({keys.MAP_IMAGE: images(3, 4)}, batch_size=[3])
     assert image_only.eval()(td)[keys.STATE_VALUE].shape == (3, 1)
+
+
+# ---- the finite-horizon Q (FQE's) -----------------------------------------------------------------
+def candidates(n: int, k: int, seed: int) -> torch.Tensor:
+    return torch.randn(n, k, keys.NUM_CANDIDATE_FEATURES, generator=torch.Generator().manual_seed(seed))
+
+
+def fitted_q() -> TensorDictModule:
+    torch.manual_seed(0)
+    q = candidate_score_module(keys.ACTION_VALUE, horizon=HORIZON, hidden=32)
+    tau = torch.arange(1, HORIZON + 1, dtype=torch.float32).repeat(3)
+    assert fit_time_baselines(q, tau, 2.0 * tau + torch.tensor([0.0, 1.0, -1.0]).repeat_interleave(HORIZON)) == 1
+    return q
+
+
+def test_untrained_q_is_the_time_baseline_for_every_candidate_and_zero_with_no_time_left() -> None:
+    q = fitted_q().eval()
+    assert q.in_keys == [keys.PIXELS, keys.MAP_IMAGE, keys.CANDIDATES, keys.TIME_LEFT]
+    assert isinstance(q.module, FiniteHorizonCandidateNet) and q.module.horizon == HORIZON
+    tau = torch.tensor([[6.0], [2.5], [0.0]])
+    td = TensorDict({keys.PIXELS: images(3, 1), keys.MAP_IMAGE: images(3, 2), keys.CANDIDATES: candidates(3, 5, 0),
+                     keys.TIME_LEFT: tau}, batch_size=[3])
+    scores = q(td)[keys.ACTION_VALUE]
+    assert scores.shape == (3, 5)
+    torch.testing.assert_close(scores, torch.tensor([12.0, 5.0, 0.0])[:, None].expand(3, 5))
+    assert float(q.module.residual.output.scale) == pytest.approx(float(torch.tensor([0.0, 1.0, -1.0]).repeat(HORIZON).std()))
+
+
+def test_fqe_target_at_a_truncated_mission_end_is_the_reward_alone() -> None:
+    """FQE's targets with the finite-horizon Q: r + γ Σ π(a'|s') Q(s', a', τ − 1); at the mission's last step
+    (τ' = 0, marked truncated, so the estimator bootstraps) Q is 0 and the target is r."""
+    q, gamma = fitted_q(), 0.9
+    loss = FQELoss(q, gamma=gamma)
+    flags = lambda *v: torch.tensor(v)[:, None]
+    td = TensorDict({
+        keys.PIXELS: images(2, 5), keys.MAP_IMAGE: images(2, 6), keys.CANDIDATES: candidates(2, 3, 1),
+        keys.TIME_LEFT: flags(2.0, 1.0), keys.ACTION: torch.tensor([0, 2]),
+        keys.NEXT: TensorDict({
+            keys.PIXELS: images(2, 7), keys.MAP_IMAGE: images(2, 8), keys.CANDIDATES: candidates(2, 3, 2),
+            keys.TIME_LEFT: flags(1.0, 0.0), keys.REWARD: flags(0.5, 0.7),
+            keys.DONE: flags(False, True), keys.TERMINATED: flags(False, False),
+            keys.TARGET_ACTION_PROBS: torch.tensor([[0.2, 0.3, 0.5], [0.2, 0.3, 0.5]]),
+        }, batch_size=[2]),
+    }, batch_size=[2])
+    targets = loss.targets(td).squeeze(-1)
+    assert targets.tolist() == pytest.approx([0.5 + gamma * 2.0, 0.7])  # untrained: Q(s', ·, 1) = b(1) = 2
+
+
+def test_finite_horizon_fqe_recovers_the_target_policys_q_by_backward_induction() -> None:
+    """Off-policy data of a 4-step mission: two candidates, candidate 0 pays 1 and candidate 1 pays 0, every
+    state alike. The behaviour picks uniformly (its mean return with τ steps left, b(τ) = 0.5 τ, is where the
+    Q starts); the target picks candidate 0 with probability 0.8, so by backward induction
+    Q^π(a, τ) = r(a) + 0.8 (τ − 1) and V^π(τ) = 0.8 τ. Four FQE iterations (a hard copy of the target after
+    each: one Bellman backup per step of the horizon) on the default-width network must reach it."""
+    horizon, k = 4, 2
+    torch.manual_seed(0)
+    q = candidate_score_module(keys.ACTION_VALUE, inputs=(), horizon=horizon)
+    tau = torch.arange(horizon, 0, -1, dtype=torch.float32).repeat(64)  # 64 episodes, τ = 4, 3, 2, 1
+    n = tau.numel()
+    action = torch.randint(0, k, (n,), generator=torch.Generator().manual_seed(1))
+    reward = (action == 0).float()[:, None]
+    features = torch.zeros(n, k, keys.NUM_CANDIDATE_FEATURES)
+    features[:, 0, 0] = 1.0  # what tells the two candidates apart
+    probs = torch.tensor([0.8, 0.2]).expand(n, k)
+    returns = reward.squeeze(-1).reshape(-1, horizon).flip(-1).cumsum(-1).flip(-1).reshape(-1)
+    fit_time_baselines(q, tau, returns)
+    data = TensorDict({
+        keys.CANDIDATES: features, keys.TIME_LEFT: tau[:, None], keys.ACTION: action,
+        keys.NEXT: TensorDict({
+            keys.CANDIDATES: features, keys.TIME_LEFT: tau[:, None] - 1, keys.REWARD: reward,
+            keys.DONE: tau[:, None] == 1, keys.TERMINATED: torch.zeros(n, 1, dtype=torch.bool),
+            keys.TARGET_ACTION_PROBS: probs,
+        }, batch_size=[n]),
+    }, batch_size=[n])
+    loss = FQELoss(q, gamma=1.0, hard_update_period=1)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    for _ in range(horizon):
+        for _ in range(300):
+            optimiser.zero_grad()
+            loss(data)["loss_qvalue"].backward()
+            optimiser.step()
+        loss.update_target()
+    grid = torch.arange(1, horizon + 1, dtype=torch.float32)
+    states = TensorDict({keys.CANDIDATES: features[:horizon], keys.TIME_LEFT: grid[:, None]}, batch_size=[horizon])
+    with torch.no_grad(), loss.q_network_params.to_module(q):
+        fitted = q.eval()(states)[keys.ACTION_VALUE]
+    exact = torch.stack([1.0 + 0.8 * (grid - 1), 0.8 * (grid - 1)], dim=-1)
+    torch.testing.assert_close(fitted, exact, atol=0.05, rtol=0.0)
+    v = (probs[:horizon] * fitted).sum(-1)
+    assert (v - 0.8 * grid).abs().max() < 0.05 and (v - 0.5 * grid).abs().max() > 0.5  # Q^π, not the behaviour's b

@@ -11,11 +11,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
 from torch import nn
 
-from opere_rl.keys import CANDIDATES, MAP_IMAGE, NUM_CANDIDATE_FEATURES, PIXELS
+from opere_rl.keys import MAP_IMAGE, NUM_CANDIDATE_FEATURES, PIXELS
 from opere_rl.modules.encoders import Pretrained, build_encoder
 from opere_rl.modules.value import OutputScale
 
@@ -43,6 +41,8 @@ class CandidateScoreNet(nn.Module):
         hidden: width of the MLP's two hidden layers.
         inputs: names of the image inputs.
         candidate_features: F.
+        extra_features: width of a float ``extra`` input ``[..., extra_features]`` of the state (e.g.
+            the time left), given to every candidate's MLP beside the images' features (0: none).
 
     Examples:
         >>> import torch
@@ -60,11 +60,13 @@ class CandidateScoreNet(nn.Module):
         hidden: int = 256,
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
         candidate_features: int = NUM_CANDIDATE_FEATURES,
+        extra_features: int = 0,
     ):
         super().__init__()
         self.inputs = tuple(inputs)
+        self.extra_features = extra_features
         self.encoders = nn.ModuleList(build_encoder(encoder, pretrained) for _ in self.inputs)
-        state_features = sum(e.out_features for e in self.encoders)
+        state_features = sum(e.out_features for e in self.encoders) + extra_features
         self.head = nn.Sequential(
             nn.Linear(state_features + candidate_features, hidden),
             nn.ReLU(),
@@ -74,35 +76,15 @@ class CandidateScoreNet(nn.Module):
         )
         self.output = OutputScale()
 
-    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+    def forward(self, *args: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         *images, candidates = args
         if len(images) != len(self.inputs):
             raise TypeError(f"expected {len(self.inputs)} images {self.inputs} and the candidates, got {len(args)} tensors")
+        if (extra is None) != (self.extra_features == 0):
+            raise TypeError(f"expected an extra input of {self.extra_features} features, got {'none' if extra is None else list(extra.shape)}")
         features = squash_features(candidates.float())
-        if images:
-            state = torch.cat([enc(img) for enc, img in zip(self.encoders, images)], dim=-1)
+        state = [enc(img) for enc, img in zip(self.encoders, images)] + ([extra.to(features.dtype)] if extra is not None else [])
+        if state:
+            state = torch.cat(state, dim=-1)
             features = torch.cat([state.unsqueeze(-2).expand(*features.shape[:-1], state.shape[-1]), features], dim=-1)
         return self.output(self.head(features)).squeeze(-1)
-
-
-def candidate_score_module(
-    out_key: NestedKey,
-    *,
-    inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
-    candidates_key: NestedKey = CANDIDATES,
-    **net_kwargs,
-) -> TensorDictModule:
-    """A :class:`CandidateScoreNet` as a TensorDict module reading ``(*inputs, candidates_key)`` and writing ``out_key`` ``[..., K]``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from opere_rl.keys import NUM_CANDIDATE_FEATURES as F
-        >>> q = candidate_score_module("action_value", inputs=("map_image",))
-        >>> td = TensorDict(map_image=torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8),
-        ...     candidates=torch.randn(4, 7, F), batch_size=[4])
-        >>> q(td)["action_value"].shape
-        torch.Size([4, 7])
-    """
-    net = CandidateScoreNet(inputs=inputs, **net_kwargs)
-    return TensorDictModule(net, in_keys=[*inputs, candidates_key], out_keys=[out_key])

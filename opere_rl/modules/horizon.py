@@ -1,4 +1,4 @@
-"""A finite-horizon value: V(s, τ) = b(τ) + r(images, τ), and 0 with no time left.
+"""A finite-horizon value: V(s, τ) = b(τ) + r(images, τ), and 0 with no time left; Q(s, a, τ) alike.
 
 With a fixed mission budget most of the return still to come is "how much
 time is left"; :class:`TimeBaseline` b(τ) carries that part (the mean training
@@ -18,9 +18,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from opere_rl.keys import MAP_IMAGE, PIXELS
+from opere_rl.keys import MAP_IMAGE, NUM_CANDIDATE_FEATURES, PIXELS
+from opere_rl.modules.candidates import CandidateScoreNet
 from opere_rl.modules.encoders import Pretrained
-from opere_rl.modules.value import DualEncoderValueNet
+from opere_rl.modules.value import DualEncoderValueNet, OutputScale
 
 
 class TimeBaseline(nn.Module):
@@ -135,13 +136,7 @@ class FiniteHorizonValueNet(nn.Module):
     def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
         """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and set the residual's output units to the
         std of what b leaves (floored at 1e-3): G − b(τ), or G / b(τ) − 1 where b(τ) > 0 (``"scale"``)."""
-        self.baseline.fit(time_left, returns)
-        expected = self.baseline(time_left.reshape(-1, 1)).reshape(-1).double()
-        left = returns.reshape(-1).double() - expected
-        if self.combine == "scale":
-            left = left[expected > 0] / expected[expected > 0]
-        scale = max(float(left.std()), 1e-3) if left.numel() > 1 else 1.0
-        self.residual.output.set(shift=0.0, scale=scale)
+        fit_baseline_and_units(self.baseline, self.residual.output, time_left, returns, relative=self.combine == "scale")
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *images, time_left = inputs
@@ -153,10 +148,82 @@ class FiniteHorizonValueNet(nn.Module):
         return torch.where(time_left > 0, value, torch.zeros_like(value))
 
 
+class FiniteHorizonCandidateNet(nn.Module):
+    """Q(s, a_k, τ) = b(τ) + r_k(images, candidates, τ / horizon) ``[..., K]``, 0 where τ ≤ 0: a finite-horizon
+    per-candidate score (FQE's Q), the counterpart of :class:`FiniteHorizonValueNet`.
+
+    ``forward(*images, candidates, time_left)``: the images in the order of ``inputs``, ``candidates``
+    float ``[..., K, F]``, ``time_left`` ``[..., 1]`` (decision steps). ``residual`` is a
+    :class:`~opere_rl.modules.CandidateScoreNet` that also sees τ / horizon, its last layer zero at
+    initialisation, so the untrained Q is b(τ) for every candidate; with no time left every Q is 0, so
+    a Bellman target r + V(s′) at the mission's last step is r. Fit b and the residual's output units
+    with :meth:`fit_targets` before training.
+
+    Examples:
+        >>> import torch
+        >>> from opere_rl.keys import NUM_CANDIDATE_FEATURES as F
+        >>> net = FiniteHorizonCandidateNet(horizon=100)
+        >>> net.fit_targets(torch.tensor([100.0, 50.0, 1.0]), torch.tensor([20.0, 10.0, 0.5]))
+        >>> images = lambda: torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+        >>> net(images(), images(), torch.randn(3, 7, F), torch.tensor([[100.0], [50.0], [0.0]])).detach()[:, 0]
+        tensor([20., 10.,  0.])
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        encoder: str = "mobilenet_v3_small",
+        pretrained: Pretrained = False,
+        hidden: int = 256,
+        inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
+        candidate_features: int = NUM_CANDIDATE_FEATURES,
+    ):
+        super().__init__()
+        self.baseline = TimeBaseline(horizon)
+        self.residual = CandidateScoreNet(encoder, pretrained, hidden, inputs, candidate_features, extra_features=1)
+        self.inputs = self.residual.inputs
+        nn.init.zeros_(self.residual.head[-1].weight)
+        nn.init.zeros_(self.residual.head[-1].bias)
+
+    @property
+    def horizon(self) -> int:
+        return self.baseline.horizon
+
+    @torch.no_grad()
+    def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
+        """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and the residual's output units to the std of G − b(τ)."""
+        fit_baseline_and_units(self.baseline, self.residual.output, time_left, returns)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        *images, candidates, time_left = inputs
+        if len(images) != len(self.inputs):
+            raise TypeError(f"expected {len(self.inputs)} images {self.inputs}, the candidates and time_left, got {len(inputs)} inputs")
+        time_left = time_left.to(self.baseline.values.dtype)
+        scores = self.baseline(time_left) + self.residual(*images, candidates, extra=time_left / self.horizon)
+        return torch.where(time_left > 0, scores, torch.zeros_like(scores))
+
+
+@torch.no_grad()
+def fit_baseline_and_units(baseline: TimeBaseline, output: OutputScale, time_left: torch.Tensor, returns: torch.Tensor,
+                           relative: bool = False) -> None:
+    """Fit ``baseline`` b(τ) to ``returns`` [N] at ``time_left`` [N] and set ``output``'s scale to the std of what
+    b leaves (floored at 1e-3): G − b(τ), or G / b(τ) − 1 where b(τ) > 0 (``relative``)."""
+    baseline.fit(time_left, returns)
+    expected = baseline(time_left.reshape(-1, 1)).reshape(-1).double()
+    left = returns.reshape(-1).double() - expected
+    if relative:
+        left = left[expected > 0] / expected[expected > 0]
+    output.set(shift=0.0, scale=max(float(left.std()), 1e-3) if left.numel() > 1 else 1.0)
+
+
+#: The networks :func:`fit_time_baselines` fits.
+FINITE_HORIZON_NETS = (FiniteHorizonValueNet, FiniteHorizonCandidateNet)
+
+
 def fit_time_baselines(module: nn.Module, time_left: torch.Tensor, returns: torch.Tensor) -> int:
-    """:meth:`FiniteHorizonValueNet.fit_targets` on every finite-horizon network inside ``module``
-    (each member of an ensemble); returns how many there were."""
-    nets = [m for m in module.modules() if isinstance(m, FiniteHorizonValueNet)]
+    """``fit_targets`` on every finite-horizon network (:data:`FINITE_HORIZON_NETS`) inside ``module``
+    (each member of an ensemble, a Q network); returns how many there were."""
+    nets = [m for m in module.modules() if isinstance(m, FINITE_HORIZON_NETS)]
     for net in nets:
         net.fit_targets(time_left, returns)
     return len(nets)
