@@ -122,17 +122,19 @@ def coverage_figure(
     return path
 
 
-def signal_figure(gains: Mapping[str, Mapping[str, Mapping[int, Mapping]]], path: str | os.PathLike) -> Path:
-    """Gain over Time-only against the number of training worlds: ``gains[env][predictor][n]`` holds
-    ``gain`` and its interval ``ci`` [lo, hi] (fractions); one panel per environment, a bar per interval."""
+def signal_figure(gains: Mapping[str, Mapping[str, Mapping[int, Mapping]]], path: str | os.PathLike,
+                  xlabels: Mapping[str, str] | None = None) -> Path:
+    """Gain over Time-only against the amount of training data: ``gains[env][predictor][n]`` holds
+    ``gain`` and its interval ``ci`` [lo, hi] (fractions); one panel per environment, a bar per interval;
+    the x axis is "training worlds" unless ``xlabels[env]`` says otherwise."""
     plt = _pyplot()
     names = list(gains)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
     for ax, name in zip(axes[0], names):
         for offset, (method, by_n) in enumerate(gains[name].items()):
             n = np.array([int(k) for k in by_n], dtype=np.float64)
-            value = 100.0 * np.array([e["gain"] for e in by_n.values()])
-            low, high = (100.0 * np.array([e["ci"][i] for e in by_n.values()]) for i in (0, 1))
+            value = 100.0 * np.array([np.nan if e["gain"] is None else e["gain"] for e in by_n.values()])
+            low, high = (100.0 * np.array([np.nan if e["ci"] is None else e["ci"][i] for e in by_n.values()]) for i in (0, 1))
             x = n * (1.0 + 0.04 * offset)  # side by side on the log axis
             ax.errorbar(x, value, yerr=[value - low, high - value], fmt="o-", capsize=3, lw=1.2,
                         color=METHOD_COLOURS.get(method), label=method)
@@ -142,7 +144,7 @@ def signal_figure(gains: Mapping[str, Mapping[str, Mapping[int, Mapping]]], path
         ax.set_xticks(ticks, [str(t) for t in ticks])
         ax.minorticks_off()
         ax.set_title(name)
-        ax.set_xlabel("training worlds")
+        ax.set_xlabel((xlabels or {}).get(name, "training worlds"))
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("gain over Time-only (% of its MSE)")
     axes[0, -1].legend(fontsize=7)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import time
 import zlib
 from collections import OrderedDict
@@ -52,6 +51,7 @@ from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.seeding import seeded
 from opere_rl.training import OfflineTraining, module_device, train_offline
+from shared_data import floor_plan_folder
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
 
@@ -257,17 +257,12 @@ def epoch_logger(logger: CSVLogger, env_name: str, seed: int, method: str) -> Ca
 
 
 # ---- shared data ------------------------------------------------------------------------------
-#: The project's shared data beside the checkout (``$OPERE_SHARED_DATA`` overrides).
-SHARED_DATA = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-
-
 def kth_plan(cfg, seed: int) -> str | None:
     """The run's real floor plan (``cfg.plans`` in turn by seed) under ``cfg.folder`` (None: the KTH
     plans of the shared data), or None where there are no plans or the plan's file is absent."""
     if not cfg.plans:
         return None
-    folder = Path(cfg.folder).expanduser() if cfg.folder else SHARED_DATA / "floorplans" / "kth"
-    path = folder / str(cfg.plans[seed % len(cfg.plans)]) / "occ_map.npy"
+    path = floor_plan_folder(cfg.folder) / str(cfg.plans[seed % len(cfg.plans)]) / "occ_map.npy"
     return str(path) if path.is_file() else None
 
 

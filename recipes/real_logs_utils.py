@@ -34,9 +34,10 @@ from opere_rl.modules import MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 from opere_rl.rewards import mc_returns
+from shared_data import SHARED_DATA
 
 #: The real CARMEN logs beside the checkout (``../shared/data/radish``; ``OPERE_SHARED_DATA`` moves it).
-DEFAULT_LOG_DIR = Path(os.environ.get("OPERE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "radish"
+DEFAULT_LOG_DIR = SHARED_DATA / "radish"
 DEFAULT_LOG_GLOB = "*.clf.bz2"
 LOG_SUFFIXES = (".clf.bz2", ".clf", ".mcap")
 MCAP_MAGIC = b"\x89MCAP0\r\n"

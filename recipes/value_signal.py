@@ -12,6 +12,13 @@ without a learned encoder, and how that grows with the number of training worlds
 - each one's squared error against the test episodes' MC returns, and its gain over Time-only,
   1 − MSE / MSE(Time-only), with a 95 % bootstrap interval over test episodes (the same resamples for both).
 
+``kth`` in ``envs`` stands for real buildings: the floor plans of ``plans``, left out in turn
+(``plans.folds`` groups, every plan held out once). The predictors are fitted on behaviour episodes from
+n start poses in each of the other plans, for each n of ``plans.subsets``, and tested on
+``plans.test_starts`` target-policy episodes in each held-out plan. Its gain is the mean over held-out
+plans, with an interval that resamples the plans and then their episodes. It is skipped, with a
+line saying so, where the plans are absent.
+
 A gain whose interval holds 0 is "cannot tell". Writes ``results.json``, ``results.md`` and
 ``figures/value_signal.png`` to ``output_dir``.
 """
@@ -37,6 +44,10 @@ from opere_rl.plotting import signal_figure
 from opere_rl.predictors import (
     COVERAGE_ONLY, MAP_STATISTICS, TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor,
 )
+from shared_data import floor_plan_folder
+
+#: The name in ``envs`` that stands for the real floor plans of ``plans``.
+PLANS = "kth"
 
 #: What the predictors read; the rest of each trajectory (camera images above all) is dropped.
 KEEP = (keys.STEP, keys.EPISODE, keys.COVERAGE, keys.CANDIDATES, keys.CANDIDATE_MASK, keys.MAP_IMAGE, keys.MC_RETURN)
@@ -59,8 +70,37 @@ def episodes(cfg: DictConfig, env_name: str) -> tuple[list, list]:
         train.append(WorldEpisode(world, policy, episode_seed(cfg.seed, i)))
     test = [WorldEpisode(world, TargetPolicy(), episode_seed(cfg.seed + 1, j * cfg.test_episodes + k))
             for j, world in enumerate(test_worlds) for k in range(cfg.test_episodes)]
-    common = dict(env_kwargs=dict(cfg.env), gamma=cfg.gamma, keep=KEEP, processes=cfg.processes, progress=cfg.progress)
-    return simulate_in_worlds(env_name, train, **common), simulate_in_worlds(env_name, test, **common)
+    return simulate(cfg, env_name, train), simulate(cfg, env_name, test)
+
+
+def simulate(cfg: DictConfig, env_name: str, episodes: list[WorldEpisode]) -> list:
+    """The trajectories of ``episodes`` in worlds of ``env_name`` (a generator's name or a floor plan's file)."""
+    return simulate_in_worlds(env_name, episodes, env_kwargs=dict(cfg.env), gamma=cfg.gamma, keep=KEEP,
+                              processes=cfg.processes, progress=cfg.progress)
+
+
+def plan_files(cfg: DictConfig) -> list[Path] | None:
+    """The occupancy grids of ``plans.names`` under ``plans.folder``, or None where any is absent."""
+    files = [floor_plan_folder(cfg.plans.folder) / str(name) / "occ_map.npy" for name in cfg.plans.names]
+    return files if all(f.is_file() for f in files) else None
+
+
+def plan_episodes(cfg: DictConfig, files: list[Path]) -> list[tuple[list, list]]:
+    """Per floor plan, its behaviour trajectories (one from each of ``max(plans.subsets)`` start poses) and its
+    target-policy test trajectories (``plans.test_starts`` other start poses). A start pose is drawn from a
+    world seed of run ``cfg.seed``'s block: training starts from its start, test starts from its end."""
+    block, starts = WORLDS_PER_RUN * cfg.seed, max(cfg.plans.subsets)
+    out = []
+    for p, path in enumerate(files):
+        train = []
+        for i in range(starts):
+            policy = BehaviourPolicy(cfg.seed * 100_000 + p * 1_000 + i)
+            policy.reset(0)
+            train.append(WorldEpisode(block + i, policy, episode_seed(cfg.seed, p * 1_000 + i)))
+        test = [WorldEpisode(block + WORLDS_PER_RUN - 1 - j, TargetPolicy(), episode_seed(cfg.seed + 1, p * 1_000 + j))
+                for j in range(cfg.plans.test_starts)]
+        out.append((simulate(cfg, str(path), train), simulate(cfg, str(path), test)))
+    return out
 
 
 def predictors(folds: int) -> dict:
@@ -77,21 +117,57 @@ def gain(units: list) -> float | None:
     return None if base <= 0 else 1.0 - sum(u[0] for u in units) / base
 
 
-def scores(cfg: DictConfig, train: list, test: list) -> dict[str, dict]:
-    """Per predictor and training subset: test MSE, gain over Time-only and its interval, and the fitted ridge strength."""
+def squared_errors(cfg: DictConfig, train: list, test: list) -> tuple[dict[str, list[torch.Tensor]], dict[str, float | None]]:
+    """Each predictor fitted on the ``train`` trajectories: its squared errors on each ``test`` trajectory
+    against the MC return, and its fitted ridge strength (None for Time-only)."""
     test_data = torch.cat(test)
     truth = test_data.get(keys.MC_RETURN)[:, 0].double()
-    lengths = [len(e) for e in test]
+    fitted = {name: make().fit(torch.cat(train)) for name, make in predictors(cfg.folds).items()}
+    errors = {name: list(((p.predict(test_data) - truth) ** 2).split([len(e) for e in test])) for name, p in fitted.items()}
+    return errors, {name: getattr(p, "alpha", None) for name, p in fitted.items()}
+
+
+def entry(cfg: DictConfig, groups: list[dict[str, list[torch.Tensor]]], name: str) -> dict:
+    """One predictor's MSE over every test row and its gain over Time-only: the mean over ``groups`` (each
+    the squared errors per test episode by predictor: all test worlds as one group, or a held-out floor
+    plan each) of the gain on that group's episodes, with its 95 % bootstrap interval (groups, then episodes)."""
+    units = [[(float(e.sum()), float(b.sum())) for e, b in zip(group[name], group[TIME_ONLY])] for group in groups]
+    gains = [g for g in map(gain, units) if g is not None]  # None: Time-only exact on a group
+    return {"mse": float(torch.cat([e for group in groups for e in group[name]]).mean()),
+            "gain": sum(gains) / len(gains) if gains else None,
+            "ci": bootstrap_interval(units, gain, resamples=cfg.n_bootstrap, seed=cfg.seed)}
+
+
+def scores(cfg: DictConfig, train: list, test: list) -> dict[str, dict]:
+    """Per predictor and training subset (the first n training worlds): test MSE, gain over Time-only and
+    its interval, and the fitted ridge strength."""
     out: dict[str, dict] = {name: {} for name in predictors(cfg.folds)}
     for n in cfg.subsets:
-        fitted = {name: make().fit(torch.cat(train[:n])) for name, make in predictors(cfg.folds).items()}
-        errors = {name: ((p.predict(test_data) - truth) ** 2).split(lengths) for name, p in fitted.items()}
-        base = [float(e.sum()) for e in errors[TIME_ONLY]]
-        for name, per_episode in errors.items():
-            units = [(float(e.sum()), b) for e, b in zip(per_episode, base)]
-            interval = bootstrap_interval([units], gain, resamples=cfg.n_bootstrap, seed=cfg.seed)
-            out[name][n] = {"mse": float(torch.cat(list(per_episode)).mean()), "gain": gain(units), "ci": interval,
-                            "alpha": getattr(fitted[name], "alpha", None)}
+        errors, alphas = squared_errors(cfg, train[:n], test)
+        for name in out:
+            out[name][n] = {**entry(cfg, [errors], name), "alpha": alphas[name]}
+    return out
+
+
+def plan_scores(cfg: DictConfig, per_plan: list[tuple[list, list]]) -> dict[str, dict]:
+    """Leave-plans-out: per predictor and n of ``plans.subsets``, fitted (once per fold) on the first n
+    behaviour trajectories of every plan outside the fold and tested on the fold's plans; the gain is the
+    mean over held-out plans, with each plan's gain (``per_plan``, in ``plans.names`` order) and each fold's
+    ridge strength."""
+    folds = [list(range(f, len(per_plan), cfg.plans.folds)) for f in range(cfg.plans.folds)]
+    out: dict[str, dict] = {name: {} for name in predictors(cfg.folds)}
+    for n in cfg.plans.subsets:
+        by_plan, alphas = {}, {name: [] for name in out}
+        for held in folds:
+            train = [t for p, (trajectories, _) in enumerate(per_plan) if p not in held for t in trajectories[:n]]
+            for p in held:
+                by_plan[p], fold_alphas = squared_errors(cfg, train, per_plan[p][1])
+            for name in out:
+                alphas[name].append(fold_alphas[name])
+        groups = [by_plan[p] for p in range(len(per_plan))]
+        for name in out:
+            per_plan_gain = [entry(cfg, [group], name)["gain"] for group in groups]
+            out[name][n] = {**entry(cfg, groups, name), "per_plan": per_plan_gain, "alpha": alphas[name]}
     return out
 
 
@@ -104,12 +180,23 @@ def verdict(entry: dict) -> str:
 
 
 def cell(entry: dict) -> str:
+    if entry["gain"] is None:
+        return "n/a (Time-only exact)"
     interval = "" if entry["ci"] is None else f" [{100 * entry['ci'][0]:+.1f}, {100 * entry['ci'][1]:+.1f}]"
     return f"{100 * entry['gain']:+.1f} %{interval} ({verdict(entry)})"
 
 
 def check_config(cfg: DictConfig) -> None:
-    check_env_names(cfg.envs)
+    check_env_names([name for name in cfg.envs if name != PLANS])
+    if PLANS in cfg.envs:
+        plans = cfg.plans
+        if not 2 <= plans.folds <= len(plans.names):
+            raise OpereError(f"plans.folds must be in [2, {len(plans.names)} plans], got {plans.folds}", "plans.folds")
+        if min(plans.subsets, default=0) < 1 or plans.test_starts < 1:
+            raise OpereError(f"plans.subsets (start poses per training plan) and plans.test_starts must be >= 1, "
+                             f"got {list(plans.subsets)} and {plans.test_starts}", "plans.subsets")
+        if max(plans.subsets) + plans.test_starts > WORLDS_PER_RUN:
+            raise OpereError(f"plans.subsets and plans.test_starts must fit in one run's {WORLDS_PER_RUN} world seeds", "plans.subsets")
     if min(cfg.subsets, default=0) < 2 or max(cfg.subsets) > cfg.train_worlds:
         raise OpereError(f"subsets must be training-world counts in [2, train_worlds={cfg.train_worlds}], got {list(cfg.subsets)}", "subsets")
     if cfg.test_worlds < 1 or cfg.test_episodes < 1 or cfg.processes < 1 or cfg.folds < 2 or cfg.n_bootstrap < 10:
@@ -118,37 +205,68 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"train_worlds + test_worlds must fit in one run's {WORLDS_PER_RUN} world seeds", "train_worlds")
 
 
+def table_rows(env_name: str, by_predictor: dict[str, dict]) -> list[str]:
+    """The markdown rows of one environment: each predictor's MSE (fewest → most training data) and gains, then Time-only's MSEs."""
+    rows = []
+    for name, by_subset in by_predictor.items():
+        if name != TIME_ONLY:
+            rows.append(f"| {env_name} | {name} | {by_subset[min(by_subset)]['mse']:.1f} → {by_subset[max(by_subset)]['mse']:.1f} | "
+                        + " | ".join(cell(e) for e in by_subset.values()) + " |")
+    return rows + [f"| {env_name} | Time-only MSE | | " + " | ".join(f"{e['mse']:.1f}" for e in by_predictor[TIME_ONLY].values()) + " |"]
+
+
 def run(cfg: DictConfig) -> None:
     check_config(cfg)
     out, t0 = Path(cfg.output_dir), time.perf_counter()
-    results, rows = {}, []
+    results, rows, plan_rows, skipped = {}, [], [], {}
     for env_name in cfg.envs:
-        train, test = episodes(cfg, env_name)
-        results[env_name] = scores(cfg, train, test)
-        for name, by_subset in results[env_name].items():
-            if name == TIME_ONLY:
-                continue
-            cells = [cell(e) for e in by_subset.values()]
-            rows.append(f"| {env_name} | {name} | {by_subset[min(by_subset)]['mse']:.1f} → {by_subset[max(by_subset)]['mse']:.1f} | "
-                        + " | ".join(cells) + " |")
-        rows.append(f"| {env_name} | Time-only MSE | | " + " | ".join(f"{e['mse']:.1f}" for e in results[env_name][TIME_ONLY].values()) + " |")
+        if env_name != PLANS:
+            results[env_name] = scores(cfg, *episodes(cfg, env_name))
+            rows += table_rows(env_name, results[env_name])
+            continue
+        files = plan_files(cfg)
+        if files is None:
+            skipped[PLANS] = f"no floor plans {list(cfg.plans.names)} under {floor_plan_folder(cfg.plans.folder)}"
+            print(f"value_signal: {PLANS} skipped: {skipped[PLANS]}", file=sys.stderr)
+            continue
+        results[PLANS] = plan_scores(cfg, plan_episodes(cfg, files))
+        plan_rows = table_rows(PLANS, results[PLANS])
     n_test = cfg.test_worlds * cfg.test_episodes
-    text = "\n".join([
-        f"# What the observations explain beyond time ({n_test} target-policy test episodes in {cfg.test_worlds} worlds; "
-        f"one behaviour episode per training world)",
-        "",
-        "Gain over Time-only: 1 − MSE / MSE(Time-only) against the test episodes' MC returns [95 % bootstrap interval over test episodes].",
-        "",
-        "| env | predictor | MSE (fewest → most worlds) | " + " | ".join(f"{n} training worlds" for n in cfg.subsets) + " |",
-        "|---|---|---|" + "---|" * len(cfg.subsets),
-        *rows,
-        "",
-    ])
+    plans, lines = cfg.plans, []
+    if rows:
+        lines += [
+            f"# What the observations explain beyond time ({n_test} target-policy test episodes in {cfg.test_worlds} worlds; "
+            f"one behaviour episode per training world)",
+            "",
+            "Gain over Time-only: 1 − MSE / MSE(Time-only) against the test episodes' MC returns [95 % bootstrap interval over test episodes].",
+            "",
+            "| env | predictor | MSE (fewest → most worlds) | " + " | ".join(f"{n} training worlds" for n in cfg.subsets) + " |",
+            "|---|---|---|" + "---|" * len(cfg.subsets),
+            *rows,
+            "",
+        ]
+    if plan_rows:
+        lines += [
+            f"# Real floor plans, leave-plans-out ({len(plans.names)} plans in {plans.folds} folds, each held out once; "
+            f"{plans.test_starts} target-policy test episodes per plan)",
+            "",
+            "Gain over Time-only, the mean over held-out plans [95 % bootstrap interval: plans, then their episodes]; "
+            "fitted on behaviour episodes from n start poses in each plan outside the fold.",
+            "",
+            "| env | predictor | MSE (fewest → most starts) | " + " | ".join(f"{n} starts per plan" for n in plans.subsets) + " |",
+            "|---|---|---|" + "---|" * len(plans.subsets),
+            *plan_rows,
+            "",
+        ]
+    text = "\n".join(lines or [f"# Nothing measured: {skipped}", ""])
     print(text)
-    figure = signal_figure({env: {m: v for m, v in r.items() if m != TIME_ONLY} for env, r in results.items()}, out / "figures" / "value_signal.png")
+    gains = {env: {m: v for m, v in r.items() if m != TIME_ONLY} for env, r in results.items()}
+    xlabels = {PLANS: "start poses per training plan"}
+    figure = signal_figure(gains, out / "figures" / "value_signal.png", xlabels) if gains else None
     seconds = time.perf_counter() - t0
-    write_results(out, {"config": OmegaConf.to_container(cfg, resolve=True), "signal": results, "seconds": seconds}, text)
-    print(f"done in {seconds:.0f} s; results in {out} (figure {figure.name})")
+    write_results(out, {"config": OmegaConf.to_container(cfg, resolve=True), "signal": results, "skipped": skipped,
+                        "seconds": seconds}, text)
+    print(f"done in {seconds:.0f} s; results in {out}" + (f" (figure {figure.name})" if figure else ""))
 
 
 @hydra.main(config_path=".", config_name="value_signal", version_base=None)
