@@ -11,7 +11,8 @@ import pytest
 from PIL import Image
 from scipy import ndimage
 
-from opere_rl.envs import GENERATORS, World, make_world
+from opere_rl import keys
+from opere_rl.envs import GENERATORS, ExplorationEnv, World, make_world
 from opere_rl.errors import OpereError
 from tests.images import png_declaring
 
@@ -128,6 +129,40 @@ def test_random_free_pose_keeps_its_clearance_and_follows_the_rng():
     assert (again.x, again.y, again.yaw) == (poses[3].x, poses[3].y, poses[3].yaw)
     with pytest.raises(OpereError, match="clearance"):
         world.random_free_pose(np.random.default_rng(0), 2.0)
+
+
+def test_random_start_pose_lies_in_the_largest_region_and_keeps_a_first_draw_there():
+    """A 6 m × 3 m hall beside a sealed 3 m × 3 m closet (a third of the free space): every start lies in the
+    hall; a seed whose plain uniform draw is already there gets that very pose; the others are drawn again."""
+    free = np.zeros((32, 97), dtype=bool)
+    free[1:31, 1:61] = free[1:31, 63:93] = True  # no door: the closet is its own region
+    world = World(~free, free, 0.1, name="hall and closet")
+    moved = 0
+    for seed in range(60):
+        start = world.random_start_pose(np.random.default_rng(seed), 0.3)
+        assert 0.1 < start.x < 6.1 and exact_clearance(world, start.x, start.y) >= 0.3
+        plain = world.random_free_pose(np.random.default_rng(seed), 0.3)
+        if plain.x < 6.1:
+            assert (start.x, start.y, start.yaw) == (plain.x, plain.y, plain.yaw)
+        else:
+            moved += 1
+    assert 5 <= moved <= 40  # about a third of the plain draws land in the closet
+
+
+def test_a_real_plans_start_shut_in_a_closet_is_drawn_again_in_the_building(shared_data):
+    """KTH plan 50052748 under world seed 50024 (a start value_signal's leave-plans-out run drew): the plain
+    uniform draw lies in a small closed region whose every cell the first scan sees, so the first observation
+    has no candidate and no policy can act; the start the environment draws has candidates."""
+    plan = World.from_file(shared_data / "floorplans" / "kth" / "50052748" / "occ_map.npy")
+    shut = plan.random_free_pose(np.random.default_rng(50024), 0.3)
+    closet = World(plan.occupied, plan.free, plan.resolution, plan.origin, plan.name, start=shut)
+    observation, _ = ExplorationEnv(closet, camera_size=32, map_size=32).reset(seed=0)
+    assert not observation[keys.CANDIDATE_MASK].any()
+    assert plan.reachable_from(shut.x, shut.y, 0.3).sum() < 0.01 * plan.navigable(0.3).sum()
+    observation, _ = ExplorationEnv(plan, world_seed=50024, camera_size=32, map_size=32).reset(seed=0)
+    assert observation[keys.CANDIDATE_MASK].any()
+    x, y = observation[keys.POSE][:2]
+    assert plan.reachable_from(x, y, 0.3).sum() > 0.5 * plan.navigable(0.3).sum()
 
 
 # ---- files -----------------------------------------------------------------------------

@@ -82,7 +82,8 @@ class ExplorationEnv(gym.Env):
     Args:
         world: a :class:`World`, a procedural world's name ("corridor",
             "room", "mine", "cave") or a floor-plan file.
-        world_seed: seed of a procedural world.
+        world_seed: seed of a procedural world; in a world without a start pose (a floor plan), of the
+            start (:meth:`~opere_rl.envs.worlds.World.random_start_pose`: in its largest navigable region).
         num_objects: objects ("artifacts") placed at random reachable free cells per episode.
         robot_radius_m: obstacles are inflated by this for planning.
     """
@@ -147,7 +148,7 @@ class ExplorationEnv(gym.Env):
             }
         )
         self.action_space = gym.spaces.Discrete(k)
-        self._start = self.world.start or self.world.random_free_pose(np.random.default_rng(world_seed), robot_radius_m)
+        self._start = self.world.start or self.world.random_start_pose(np.random.default_rng(world_seed), robot_radius_m)
         reachable = self.world.reachable_from(self._start.x, self._start.y, robot_radius_m) & self.world.free
         self._reachable_xy = np.stack(self.world.centre_of(*np.nonzero(reachable)), axis=1)
         self._reachable_map: tuple[tuple, np.ndarray] | None = None  # (grid extent, reachable cells in it)

@@ -219,6 +219,18 @@ class World:
         x, y = self.centre_of(rows[pick], cols[pick])
         return Pose2D(0.0, float(x), float(y), float(rng.uniform(-np.pi, np.pi)), frame_id="map")
 
+    def random_start_pose(self, rng: np.random.Generator, radius_m: float = 0.0) -> Pose2D:
+        """A start to explore from: :meth:`random_free_pose` drawn again from ``rng`` until it lies in the largest
+        8-connected navigable region, so a robot never starts shut in a speck of free space or a room behind a
+        closed door of a floor plan, with nothing to explore (no frontier, no candidate); a first draw that lies
+        there is returned as it is. Uniform over that region."""
+        labels, _ = ndimage.label(self.navigable(radius_m), structure=_EIGHT)
+        largest = int(np.argmax(np.bincount(labels.ravel())[1:])) + 1 if labels.any() else 0
+        while True:
+            pose = self.random_free_pose(rng, radius_m)
+            if labels[self.cell_of(pose.x, pose.y)] == largest:
+                return pose
+
 
 # ---- files ------------------------------------------------------------------
 def _map_metadata(path: Path) -> dict[str, Any]:
