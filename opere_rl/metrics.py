@@ -1,6 +1,6 @@
 """Evaluation metrics: NRMSE and R² of predicted against true values, decision regret, coverage,
-a path's reversals and revisits, bootstrap intervals over seeds and episodes, and the headroom a
-state value has over a time-only one.
+a path's reversals and revisits, bootstrap intervals over seeds and episodes and the verdict a
+paired difference's interval gives, and the headroom a state value has over a time-only one.
 
 Every metric takes tensors, numpy arrays or sequences and returns a float.
 """
@@ -268,3 +268,18 @@ def bootstrap_interval(
     tail = 100.0 * (1.0 - confidence) / 2.0
     low, high = np.percentile(estimates, [tail, 100.0 - tail])
     return [float(low), float(high)]
+
+
+def claim_verdict(ci: list[float] | tuple[float, float] | None, lower_is_better: bool) -> str:
+    """"holds" / "does not hold" where the interval ``ci`` [lo, hi] of (claimed better − other) excludes 0
+    the right / wrong way, else "cannot tell" (also where there is no interval).
+
+    Examples:
+        >>> claim_verdict([-0.3, -0.1], lower_is_better=True), claim_verdict([-0.1, 0.2], True), claim_verdict(None, False)
+        ('holds', 'cannot tell', 'cannot tell')
+    """
+    if ci is None:
+        return "cannot tell"
+    low, high = ci
+    better, worse = (high < 0, low > 0) if lower_is_better else (low > 0, high < 0)
+    return "holds" if better else "does not hold" if worse else "cannot tell"

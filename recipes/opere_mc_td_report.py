@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from opere_rl.atomic import write_atomic
-from opere_rl.metrics import bootstrap_interval, nrmse, r2_score
+from opere_rl.metrics import bootstrap_interval, claim_verdict, nrmse, r2_score
 from opere_rl.plotting import ValueTrace, coverage_figure, value_figure
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 
@@ -187,12 +187,8 @@ def _rollout_table(runs: list[dict]) -> dict[str, dict]:
 
 # ---- claims ----------------------------------------------------------------------------------------
 def verdict(difference: dict[str, Any], lower_is_better: bool) -> str:
-    """"holds" / "does not hold" where the interval of (claimed better − other) excludes 0 the right / wrong way, else "cannot tell"."""
-    if difference["ci"] is None:
-        return "cannot tell"
-    low, high = difference["ci"]
-    better, worse = (high < 0, low > 0) if lower_is_better else (low > 0, high < 0)
-    return "holds" if better else "does not hold" if worse else "cannot tell"
+    """:func:`~opere_rl.metrics.claim_verdict` of a ``{"mean", "ci"}`` difference."""
+    return claim_verdict(difference["ci"], lower_is_better)
 
 
 def _fit_claim(runs: list[dict], source: str, better: str, other: str) -> dict[str, Any]:

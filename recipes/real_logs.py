@@ -2,7 +2,7 @@
 on held-out episodes, scored against their Monte-Carlo returns.
 
     python recipes/real_logs.py [LOG ...] [--out DIR] [--episode-steps 120]
-        [--test-fraction 0.2] [--seed 0] [--epochs 3] [--map-size 32] ...
+        [--test-fraction 0.2] [--seed 0] [--seeds 3] [--epochs 3] [--map-size 32] ...
 
 Each log (ROS 2 MCAP or CARMEN ``.clf[.bz2]``; default: the radish logs in
 ``../shared/data/radish/*.clf.bz2``) is one long run. The reader cuts it into
@@ -20,7 +20,14 @@ images fitted on the same training episodes (:mod:`opere_rl.predictors`):
 Time-only, the mean training return at the same step index, and Coverage-only,
 a ridge regression on the step, the coverage counts and the frontier count.
 
-The defaults fit the four radish logs into about 3 minutes on a 2-core CPU:
+The ensemble is trained ``--seeds`` times (seeds ``--seed``, ``--seed`` + 1, ...): every score of Ours is
+the mean over those training runs, and each claim (Ours against each baseline, w/ TD against w/o TD)
+is the paired NRMSE difference with a 95 % bootstrap interval that resamples the training seeds and
+then the held-out episodes: "holds" / "does not hold" where it excludes 0, else "cannot tell" (always,
+with one seed). The figures, the annotated logs, ``predictions.csv`` and ``value_offline.pt`` are
+the first seed's.
+
+The defaults fit the four radish logs into about 3 minutes a seed on a 2-core CPU:
 32-pixel map images, 3 epochs, one torch thread (on a shared 2-core machine a
 second thread made training many times slower, not faster). After training,
 the BatchNorm statistics are recomputed over the training steps: MobileNetV3's
@@ -31,10 +38,11 @@ gamma = 1 made the adapted values drift up through each episode.
 Writes to ``--out`` (default ``outputs/real_logs/<date-time>``; built in a
 temporary folder beside it and moved into place when complete):
 
-- ``results.json``: config, per log and overall NRMSE and R² w/ and w/o TD and
-  of the baselines (``baselines``: ``"Time-only"``, ``"Coverage-only"``; the
-  regression's fit under ``baseline_fit``), episodes and steps used for
-  training and testing, seconds per stage; ``results.md``: the table;
+- ``results.json``: config, per log and overall NRMSE and R² w/ and w/o TD (mean
+  over seeds; each seed's under ``per_seed``) and of the baselines
+  (``baselines``: ``"Time-only"``, ``"Coverage-only"``; the regression's fit
+  under ``baseline_fit``), the ``claims``, episodes and steps used for
+  training and testing, seconds per stage; ``results.md``: the tables;
   ``config.json``: the settings.
 - ``predictions.csv``: every held-out step's stamp, MC return and predictions.
 - ``figures/value_<log>.png``: predictions (and the ensemble's spread) against
@@ -81,6 +89,7 @@ from opere_rl.predictors import COVERAGE_ONLY, fit_baselines
 from opere_rl.training import OfflineTraining, torch_threads, train_offline
 
 from real_logs_utils import (
+    CLAIMS,
     VALUE_SCHEMA,
     VALUE_SCHEMA_NAME,
     VALUE_TOPIC,
@@ -90,8 +99,11 @@ from real_logs_utils import (
     baseline_inputs,
     as_mcap,
     check_logs,
+    claims,
     default_logs,
+    episode_units,
     held_out_count,
+    mean_scores,
     offline_predictions,
     online_predictions,
     plot_values,
@@ -112,6 +124,7 @@ class Config:
     episode_steps: int = 120
     test_fraction: float = 0.2
     seed: int = 0
+    seeds: int = 3
     rate_hz: float = 2.0
     map_size: int = 32
     max_gap_s: float = 5.0
@@ -163,44 +176,48 @@ def state_keys(data: Sequence[LogData]) -> tuple[str, ...]:
 
 
 def train(
-    config: Config, data: Sequence[LogData], image_keys: Sequence[str], work: Path, progress: bool
+    config: Config, data: Sequence[LogData], image_keys: Sequence[str], seed: int, work: Path | None, progress: bool
 ) -> tuple[MinEnsembleValue, list[dict[str, float]]]:
-    """The offline module, MC-trained on the training episodes of every log, and its per-epoch losses.
+    """The offline module, MC-trained on the training episodes of every log under ``seed``, and its per-epoch losses.
 
     It reads ``image_keys`` and ``time_left``: a finite-horizon value, the training returns' mean per
     time left (:class:`~opere_rl.modules.TimeBaseline`) plus what the images add, in the units of the
     residual returns (:func:`~opere_rl.modules.fit_time_baselines`); ``train_offline`` then recomputes its BatchNorm statistics
     over those steps (precise BN: without it the eval-mode predictions are nearly constant after a
-    short training). The losses also go to
+    short training). Given a ``work`` folder, the losses also go to
     ``work/metrics`` (TorchRL's CSV logger), the module to ``work/value_offline.pt``.
     """
-    module = make_value_ensemble(config.members, horizon=config.episode_steps, image_keys=image_keys, hidden=config.hidden, seed=config.seed)
+    module = make_value_ensemble(config.members, horizon=config.episode_steps, image_keys=image_keys, hidden=config.hidden, seed=seed)
     steps = torch.cat([e.select(*module.in_keys, keys.MC_RETURN) for d in data for e in d.train])
     fit_time_baselines(module, steps[keys.TIME_LEFT], steps[keys.MC_RETURN])
-    logger = CSVLogger("metrics", log_dir=str(work))
+    logger = CSVLogger("metrics", log_dir=str(work)) if work is not None else None
 
     def log_epoch(epoch: int, means: dict[str, float]) -> None:
         for name, value in means.items():
             logger.log_scalar(f"train/{name}", value, step=epoch + 1)
 
     training = OfflineTraining(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr)
-    history = train_offline(MCValueLoss(module), steps, training, seed=config.seed, on_epoch=log_epoch, progress=progress)
-    checkpoint = {"image_keys": list(image_keys), "horizon": config.episode_steps, "hidden": config.hidden,
-                  "members": config.members, "state_dict": module.state_dict()}
-    torch.save(checkpoint, work / "value_offline.pt")
+    history = train_offline(MCValueLoss(module), steps, training, seed=seed, on_epoch=log_epoch if logger else None,
+                            progress=progress, desc=f"MC training (seed {seed})")
+    if work is not None:
+        checkpoint = {"image_keys": list(image_keys), "horizon": config.episode_steps, "hidden": config.hidden,
+                      "members": config.members, "state_dict": module.state_dict()}
+        torch.save(checkpoint, work / "value_offline.pt")
     return module, history
 
 
 @dataclass(frozen=True)
 class LogOutcome:
-    """One log's evaluation: its ``results.json`` entry, the held-out MC returns [T] and predictions
-    (the baselines' float64 [T] by name), the CSV rows."""
+    """One log's evaluation: its ``results.json`` entry, the held-out MC returns [T], per training seed
+    Ours' predictions w/ and w/o TD, the baselines' float64 [T] by name, per seed the held-out episodes'
+    units of the claims (:func:`~real_logs_utils.episode_units`), the CSV rows (the first seed's)."""
 
     entry: dict
     truth: torch.Tensor
-    online: Predictions
-    offline: Predictions
+    online: list[Predictions]
+    offline: list[Predictions]
     baselines: dict[str, torch.Tensor]
+    units: list[list[dict]]
     rows: list[dict]
 
 
@@ -234,16 +251,21 @@ def predict(config: Config, module: MinEnsembleValue, data: LogData, progress: b
 
 
 def evaluate_log(
-    config: Config, module: MinEnsembleValue, baselines: dict, data: LogData, work: Path, progress: bool
+    config: Config, modules: Sequence[MinEnsembleValue], baselines: dict, data: LogData, work: Path, progress: bool
 ) -> LogOutcome:
-    """Predict one log's held-out steps w/ and w/o TD and by the baselines, score them, and write its
-    figure and annotated copy."""
+    """Predict one log's held-out steps w/ and w/o TD (each seed's module) and by the baselines, score
+    them, and write its figure and annotated copy (the first seed's predictions)."""
     start = time.perf_counter()
-    offline, online, skipped = predict(config, module, data, progress)
+    runs = [predict(config, module, data, progress) for module in modules]
     held_out = torch.cat([baseline_inputs(e) for e in data.test])
     baseline_values = {name: predictor.predict(held_out) for name, predictor in baselines.items()}
     predicted = time.perf_counter()
-    truth, with_td, without_td = mc_truth(data.test), Predictions.cat(online), Predictions.cat(offline)
+    truth = mc_truth(data.test)
+    online, offline = [Predictions.cat(r[1]) for r in runs], [Predictions.cat(r[0]) for r in runs]
+    per_seed = [{"with_td": scores(on.value, truth), "without_td": scores(off.value, truth)} for on, off in zip(online, offline)]
+    lengths = [e.shape[0] for e in data.test]
+    units = [episode_units(truth, lengths, {"Ours w/ TD": on.value, "Ours w/o TD": off.value, **baseline_values})
+             for on, off in zip(online, offline)]
     name = data.log.name
     entry = {
         "source": str(data.log.path),
@@ -254,21 +276,24 @@ def evaluate_log(
                      "test_ids": [int(e[keys.EPISODE][0]) for e in data.test]},
         "steps": {"read": data.report.steps, "train": sum(e.shape[0] for e in data.train),
                   "test": int(truth.shape[0])},
-        "with_td": scores(with_td.value, truth),
-        "without_td": scores(without_td.value, truth),
+        "with_td": mean_scores([p["with_td"] for p in per_seed]),
+        "without_td": mean_scores([p["without_td"] for p in per_seed]),
+        "per_seed": per_seed,
         "baselines": {name: scores(values, truth) for name, values in baseline_values.items()},
-        "td_skipped_updates": skipped,
+        "claims": claims(units, config.seed),
+        "td_skipped_updates": [r[2] for r in runs],
         "figure": f"figures/value_{name}.png",
         "annotated_log": f"logs/{name}_value.mcap",
     }
-    records = value_records(data.test, online, offline)
+    records = value_records(data.test, runs[0][1], runs[0][0])
     counts = copy_with_json_channel(data.mcap, work / entry["annotated_log"], VALUE_TOPIC, VALUE_SCHEMA_NAME, VALUE_SCHEMA, records,
                                     library="opere_rl recipes/real_logs.py", progress=progress, desc=name)
     entry["annotated_messages"] = dict(sorted(counts.items()))
-    plot_values(work / entry["figure"], name, data.test, with_td, without_td, baseline_values, entry, data.log.carmen)
+    first = {"baselines": entry["baselines"], **per_seed[0]}
+    plot_values(work / entry["figure"], name, data.test, online[0], offline[0], baseline_values, first, data.log.carmen)
     entry["seconds"] = {"read": data.seconds, "online": predicted - start, "write": time.perf_counter() - predicted}
-    rows = list(prediction_rows(name, data.test, online, offline, baseline_values))
-    return LogOutcome(entry, truth, with_td, without_td, baseline_values, rows)
+    rows = list(prediction_rows(name, data.test, runs[0][1], runs[0][0], baseline_values))
+    return LogOutcome(entry, truth, online, offline, baseline_values, units, rows)
 
 
 def mc_truth(episodes: Sequence[TensorDict]) -> torch.Tensor:
@@ -276,18 +301,24 @@ def mc_truth(episodes: Sequence[TensorDict]) -> torch.Tensor:
     return torch.cat([e[keys.MC_RETURN][:, 0] for e in episodes])
 
 
-def overall(outcomes: Sequence[LogOutcome]) -> dict:
-    """Scores over the held-out steps of all logs together, and the episode and step totals."""
+def overall(outcomes: Sequence[LogOutcome], seed: int) -> dict:
+    """Scores over the held-out steps of all logs together (Ours: mean over seeds, each seed's under
+    ``per_seed``), the claims over every held-out episode, and the episode and step totals."""
     truth = torch.cat([o.truth for o in outcomes])
     entries = [o.entry for o in outcomes]
+    seeds = range(len(outcomes[0].online))
+    per_seed = [{"with_td": scores(torch.cat([o.online[s].value for o in outcomes]), truth),
+                 "without_td": scores(torch.cat([o.offline[s].value for o in outcomes]), truth)} for s in seeds]
     return {
         "episodes": {k: sum(e["episodes"][k] for e in entries) for k in ("train", "test")},
         "steps": {k: sum(e["steps"][k] for e in entries) for k in ("read", "train", "test")},
-        "with_td": scores(torch.cat([o.online.value for o in outcomes]), truth),
-        "without_td": scores(torch.cat([o.offline.value for o in outcomes]), truth),
+        "with_td": mean_scores([p["with_td"] for p in per_seed]),
+        "without_td": mean_scores([p["without_td"] for p in per_seed]),
+        "per_seed": per_seed,
         "baselines": {
             name: scores(torch.cat([o.baselines[name] for o in outcomes]), truth) for name in outcomes[0].baselines
         },
+        "claims": claims([[u for o in outcomes for u in o.units[s]] for s in seeds], seed),
     }
 
 
@@ -307,20 +338,25 @@ def run(config: Config, out: Path, *, overwrite: bool = False, progress: bool = 
         with tempfile.TemporaryDirectory(prefix=".sources.", dir=work) as sources:  # CARMEN logs as MCAP
             data = load_logs(config, logs, Path(sources), progress)
             read = time.perf_counter()
-            module, history = train(config, data, state_keys(data), work, progress)
+            image_keys = state_keys(data)
+            trained_runs = [train(config, data, image_keys, config.seed + i, work if i == 0 else None, progress)
+                            for i in range(config.seeds)]
+            modules = [module for module, _ in trained_runs]
             trained = time.perf_counter()
             baselines, baseline_fit = fit_training_baselines(data)
             fitted = time.perf_counter()
             (work / "figures").mkdir()
             (work / "logs").mkdir()
-            outcomes = [evaluate_log(config, module, baselines, d, work, progress) for d in data]
+            outcomes = [evaluate_log(config, modules, baselines, d, work, progress) for d in data]
         results = {
             "config": asdict(config),
-            "state_keys": list(module.in_keys),
-            "train_history": history,
+            "state_keys": list(modules[0].in_keys),
+            "train_history": trained_runs[0][1],
+            "train_histories": [history for _, history in trained_runs],
             "baseline_fit": baseline_fit,
+            "claims": list(CLAIMS),
             "logs": {d.log.name: o.entry for d, o in zip(data, outcomes)},
-            "overall": overall(outcomes),
+            "overall": overall(outcomes, config.seed),
         }
         results["overall"]["seconds"] = {
             "read": read - start, "train": trained - read, "baselines": fitted - trained,
@@ -355,7 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     options = (
         ("--episode-steps", "episode_steps", positive_int, "decision steps per episode"),
         ("--test-fraction", "test_fraction", _fraction, "fraction of each log's last episodes held out"),
-        ("--seed", "seed", int, "seeds the initialisation and the batch order"),
+        ("--seed", "seed", int, "seeds the initialisation and the batch order (the first training run)"),
+        ("--seeds", "seeds", positive_int, "training runs (seeds --seed, --seed + 1, ...): scores are their mean, the claims' intervals resample them"),
         ("--rate", "rate_hz", positive_float, "decision rate (Hz)"),
         ("--map-size", "map_size", positive_int, "map image side (pixels)"),
         ("--max-gap", "max_gap_s", positive_float, "seconds of sensor silence that cut an episode"),

@@ -29,7 +29,7 @@ from opere_rl.io.convert import carmen_to_mcap
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import list_topics, stamp_to_ns
 from opere_rl.io.trajectories import ReadReport
-from opere_rl.metrics import nrmse, r2_score
+from opere_rl.metrics import bootstrap_interval, claim_verdict, nrmse, r2_score
 from opere_rl.modules import MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
@@ -46,6 +46,16 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 BASELINE_KEYS = (keys.STEP, keys.EPISODE, keys.MC_RETURN, keys.COVERAGE, keys.CANDIDATES, keys.CANDIDATE_MASK)
 #: The methods of the table and the figure, in their order: the baselines, then Ours.
 METHODS = (TIME_ONLY, COVERAGE_ONLY, "Ours w/o TD", "Ours w/ TD")
+#: The claims per log and overall, by name: (the method claimed better, the other), by NRMSE.
+CLAIMS = {
+    "Ours w/o TD predicts better than Time-only": ("Ours w/o TD", TIME_ONLY),
+    "Ours w/ TD predicts better than Time-only": ("Ours w/ TD", TIME_ONLY),
+    "Ours w/o TD predicts better than Coverage-only": ("Ours w/o TD", COVERAGE_ONLY),
+    "Ours w/ TD predicts better than Coverage-only": ("Ours w/ TD", COVERAGE_ONLY),
+    "TD adaptation lowers NRMSE (w/ TD against w/o TD)": ("Ours w/ TD", "Ours w/o TD"),
+}
+#: Training seeds a claim needs for a verdict other than "cannot tell" (one seed's interval omits the seed-to-seed noise).
+MIN_SEEDS_FOR_A_VERDICT = 2
 #: predictions.csv columns of the baselines.
 BASELINE_COLUMNS = {TIME_ONLY: "time_only", COVERAGE_ONLY: "coverage_only"}
 
@@ -241,6 +251,45 @@ def baseline_inputs(episode: TensorDictBase) -> TensorDictBase:
     return episode.select(*BASELINE_KEYS, strict=False)
 
 
+def mean_scores(per_seed: Sequence[dict[str, float | None]]) -> dict[str, float | None]:
+    """Each score's mean over seeds (None where a seed has none)."""
+    return {name: None if any(s[name] is None for s in per_seed) else sum(s[name] for s in per_seed) / len(per_seed)
+            for name in per_seed[0]}
+
+
+def episode_units(truth: torch.Tensor, lengths: Sequence[int], predictions: dict[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
+    """Per held-out episode (``lengths`` steps each, in order), its MC returns (``"truth"``) and each
+    method's predictions: what the claims' bootstrap resamples."""
+    parts = {"truth": truth.split(list(lengths)), **{m: p.split(list(lengths)) for m, p in predictions.items()}}
+    return [{m: part[i] for m, part in parts.items()} for i in range(len(lengths))]
+
+
+def nrmse_difference(better: str, other: str):
+    """Units (episodes) → NRMSE of ``better`` − NRMSE of ``other`` over their steps together (None: constant truth)."""
+    def statistic(units: list[dict[str, torch.Tensor]]) -> float | None:
+        truth = torch.cat([u["truth"] for u in units])
+        try:
+            return nrmse(torch.cat([u[better] for u in units]), truth) - nrmse(torch.cat([u[other] for u in units]), truth)
+        except ValueError:
+            return None
+    return statistic
+
+
+def claims(units_by_seed: Sequence[list[dict]], seed: int) -> dict[str, dict]:
+    """Each claim of :data:`CLAIMS`: the paired NRMSE difference (claimed better − other), its mean over
+    training seeds and 95 % bootstrap interval (seeds, then held-out episodes), and its verdict
+    ("cannot tell" below :data:`MIN_SEEDS_FOR_A_VERDICT` seeds, whatever the interval)."""
+    out = {}
+    for name, (better, other) in CLAIMS.items():
+        statistic = nrmse_difference(better, other)
+        values = [v for v in (statistic(units) for units in units_by_seed) if v is not None]
+        ci = bootstrap_interval([list(u) for u in units_by_seed], statistic, seed=seed)
+        verdict = claim_verdict(ci, lower_is_better=True) if len(units_by_seed) >= MIN_SEEDS_FOR_A_VERDICT else "cannot tell"
+        out[name] = {"verdict": verdict,
+                     "nrmse_difference": {"mean": sum(values) / len(values) if values else None, "ci": ci}}
+    return out
+
+
 def scores(pred: torch.Tensor, true: torch.Tensor) -> dict[str, float | None]:
     """NRMSE (by the range of the truth) and R² of ``pred`` against ``true``; None where undefined (constant truth)."""
     out = {}
@@ -324,6 +373,14 @@ def _cell(score: dict, best: bool) -> str:
     return f"**{text}**" if best else text
 
 
+def _claim_cell(claim: dict) -> str:
+    difference = claim["nrmse_difference"]
+    if difference["mean"] is None:
+        return claim["verdict"]
+    interval = "" if difference["ci"] is None else f" [{difference['ci'][0]:+.3f}, {difference['ci'][1]:+.3f}]"
+    return f"{claim['verdict']} ({difference['mean']:+.3f}{interval})"
+
+
 def method_scores(entry: dict) -> dict[str, dict]:
     """A ``results.json`` entry's scores by method name, in :data:`METHODS` order."""
     return {**entry["baselines"], "Ours w/o TD": entry["without_td"], "Ours w/ TD": entry["with_td"]}
@@ -336,7 +393,8 @@ def results_markdown(results: dict) -> str:
     lines = [
         "# Real logs: value prediction against Monte-Carlo returns",
         "",
-        f"State: {', '.join(results['state_keys'])}; episodes of {config['episode_steps']} steps "
+        f"State: {', '.join(results['state_keys'])}; Ours: the mean over {config['seeds']} training seeds; "
+        f"episodes of {config['episode_steps']} steps "
         f"at {config['rate_hz']:g} Hz, the last {config['test_fraction']:g} of each log held out; "
         "NRMSE normalised by the range of the MC returns. Baselines without images, fitted on the same "
         "training episodes: Time-only, the mean training return at the same step; Coverage-only, a ridge "
@@ -354,6 +412,16 @@ def results_markdown(results: dict) -> str:
             f"| {name} | {entry['episodes']['train']} | {entry['episodes']['test']} | {entry['steps']['test']} | "
             + " | ".join(cells) + " |"
         )
+    logs = {**results["logs"], "overall": results["overall"]}
+    lines += [
+        "",
+        "Claims: the paired NRMSE difference (claimed better − other; < 0: the claim's way), mean over seeds "
+        "[95 % bootstrap interval: seeds, then held-out episodes].",
+        "",
+        "| claim | " + " | ".join(logs) + " |",
+        "|---|" + "---|" * len(logs),
+        *(f"| {claim} | " + " | ".join(_claim_cell(entry["claims"][claim]) for entry in logs.values()) + " |" for claim in CLAIMS),
+    ]
     fit = results["baseline_fit"][COVERAGE_ONLY]
     lines += ["", f"Coverage-only: features {', '.join(fit['features'])} (standardised, with squares and products); "
               f"ridge strength {fit['alpha']:g} by leave-one-episode-out cross-validation."]

@@ -1,7 +1,8 @@
 """recipes/real_logs.py on an excerpt of the real Intel log: results, the baselines (recomputed
 here from the log read again), the annotated MCAP copy (every original message kept, one
-``/exploration/value`` message per held-out step, equal to predictions recomputed here),
-determinism, and bad input."""
+``/exploration/value`` message per held-out step, equal to predictions recomputed here), the
+mean over two training seeds and the claims' paired differences (recomputed here from each
+seed's predictions), determinism, and bad input."""
 
 from __future__ import annotations
 
@@ -35,9 +36,9 @@ import real_logs  # noqa: E402
 import real_logs_utils  # noqa: E402
 
 NAME = "intel-head"
-#: Tiny settings: 10 whole episodes of 24 steps (12 s) from the excerpt, the last 3 held out.
+#: Tiny settings: 10 whole episodes of 24 steps (12 s) from the excerpt, the last 3 held out; two training seeds.
 ARGS = ["--episode-steps", "24", "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "16",
-        "--hidden", "16", "--seed", "3", "--td-lr", "1e-4", "-q"]
+        "--hidden", "16", "--seed", "3", "--seeds", "2", "--td-lr", "1e-4", "-q"]
 TEST_EPISODES, TEST_STEPS = 3, 72
 
 
@@ -133,10 +134,17 @@ def test_results_hold_finite_scores_for_the_held_out_episodes(run, results, pred
             assert all(math.isfinite(v) for v in variant.values())
         assert list(scored["baselines"]) == ["Time-only", "Coverage-only"]
     assert math.isfinite(results["overall"]["seconds"]["total"])
-    assert len(results["train_history"]) == 1
-    # The scores are those of predictions.csv against its MC returns (computed here with numpy).
+    assert len(results["train_history"]) == 1 and len(results["train_histories"]) == 2
+    assert results["train_histories"][0] == results["train_history"]
+    # Ours' scores are the mean over the two seeds; each seed's are its own predictions'.
+    for scored in (entry, results["overall"]):
+        assert len(scored["per_seed"]) == 2 and scored["per_seed"][0] != scored["per_seed"][1]
+        for variant in ("with_td", "without_td"):
+            for metric in ("nrmse", "r2"):
+                assert scored[variant][metric] == pytest.approx(sum(p[variant][metric] for p in scored["per_seed"]) / 2, rel=1e-12)
+    # The first seed's scores are those of predictions.csv against its MC returns (computed here with numpy).
     truth = np.array([float(r["mc_return"]) for r in predictions])
-    scored = {**{v: entry[v] for v in ("with_td", "without_td")}, **entry["baselines"]}
+    scored = {**entry["per_seed"][0], **entry["baselines"]}
     for variant, column in (("with_td", "value"), ("without_td", "offline_value"),
                             ("Time-only", "time_only"), ("Coverage-only", "coverage_only")):
         pred = np.array([float(r[column]) for r in predictions])
@@ -156,9 +164,37 @@ def test_results_hold_finite_scores_for_the_held_out_episodes(run, results, pred
     cells = next(line for line in table.splitlines() if line.startswith(f"| {NAME} |")).split(" | ")[4:]
     time_only = entry["baselines"]["Time-only"]
     assert cells[0].strip("* ") == f"{time_only['nrmse']:.3f} / {time_only['r2']:.3f}"
+    assert "| TD adaptation lowers NRMSE (w/ TD against w/o TD) |" in table and "mean over 2 training seeds" in table
     assert (run / "figures" / f"value_{NAME}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (run / "metrics" / "scalars" / "train" / "loss_value.csv").exists()
     assert not list(run.parent.glob(".*"))  # no temporary folder left beside the output
+
+
+def test_claims_are_paired_nrmse_differences_over_seeds_with_an_interval(results, predictions):
+    """Each claim's mean is the mean over seeds of (claimed better − other) NRMSE over the held-out steps
+    (the first seed's recomputed here from predictions.csv), its interval brackets that mean's seeds, and its
+    verdict follows the interval's sign."""
+    entry = results["logs"][NAME]
+    assert list(entry["claims"]) == results["claims"] == list(real_logs_utils.CLAIMS)
+    truth = np.array([float(r["mc_return"]) for r in predictions])
+    columns = {"Ours w/ TD": "value", "Ours w/o TD": "offline_value", "Time-only": "time_only", "Coverage-only": "coverage_only"}
+    nrmse = lambda column: np.sqrt(np.mean((np.array([float(r[column]) for r in predictions]) - truth) ** 2)) / np.ptp(truth)
+
+    def seed_nrmse(method: str) -> list[float]:
+        """Each seed's NRMSE of ``method`` (a baseline's is the same for both)."""
+        variant = {"Ours w/ TD": "with_td", "Ours w/o TD": "without_td"}.get(method)
+        return [p[variant]["nrmse"] for p in entry["per_seed"]] if variant else [entry["baselines"][method]["nrmse"]] * 2
+
+    for name, (better, other) in real_logs_utils.CLAIMS.items():
+        claim = entry["claims"][name]
+        seed_values = [a - b for a, b in zip(seed_nrmse(better), seed_nrmse(other))]
+        assert seed_values[0] == pytest.approx(nrmse(columns[better]) - nrmse(columns[other]), rel=1e-6)
+        assert claim["nrmse_difference"]["mean"] == pytest.approx(sum(seed_values) / 2, rel=1e-9)
+        low, high = claim["nrmse_difference"]["ci"]
+        assert low <= high
+        expected = "holds" if high < 0 else "does not hold" if low > 0 else "cannot tell"
+        assert claim["verdict"] == expected
+    assert list(results["overall"]["claims"]) == list(real_logs_utils.CLAIMS)
 
 
 def test_baselines_are_fitted_on_the_training_episodes(excerpt, results, predictions):
