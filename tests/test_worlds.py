@@ -12,7 +12,8 @@ from PIL import Image
 from scipy import ndimage
 
 from opere_rl import keys
-from opere_rl.envs import GENERATORS, ExplorationEnv, World, make_world
+from opere_rl.envs import GENERATORS, ExplorationEnv, TargetPolicy, World, make_world
+from opere_rl.envs.rollout import candidate_policy, run_episode
 from opere_rl.errors import OpereError
 from tests.images import png_declaring
 
@@ -152,12 +153,16 @@ def test_random_start_pose_lies_in_the_largest_region_and_keeps_a_first_draw_the
 def test_a_real_plans_start_shut_in_a_closet_is_drawn_again_in_the_building(shared_data):
     """KTH plan 50052748 under world seed 50024 (a start value_signal's leave-plans-out run drew): the plain
     uniform draw lies in a small closed region whose every cell the first scan sees, so the first observation
-    has no candidate and no policy can act; the start the environment draws has candidates."""
+    has no candidate and no policy can act (an episode from it is one clear error); the start the
+    environment draws has candidates."""
     plan = World.from_file(shared_data / "floorplans" / "kth" / "50052748" / "occ_map.npy")
     shut = plan.random_free_pose(np.random.default_rng(50024), 0.3)
     closet = World(plan.occupied, plan.free, plan.resolution, plan.origin, plan.name, start=shut)
-    observation, _ = ExplorationEnv(closet, camera_size=32, map_size=32).reset(seed=0)
+    shut_in = ExplorationEnv(closet, camera_size=32, map_size=32)
+    observation, _ = shut_in.reset(seed=0)
     assert not observation[keys.CANDIDATE_MASK].any()
+    with pytest.raises(OpereError, match="occ_map: nothing to explore from the start"):  # not a policy's traceback
+        run_episode(shut_in, candidate_policy(TargetPolicy()), seed=0)
     assert plan.reachable_from(shut.x, shut.y, 0.3).sum() < 0.01 * plan.navigable(0.3).sum()
     observation, _ = ExplorationEnv(plan, world_seed=50024, camera_size=32, map_size=32).reset(seed=0)
     assert observation[keys.CANDIDATE_MASK].any()

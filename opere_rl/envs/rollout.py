@@ -13,6 +13,7 @@ from tensordict import TensorDict
 
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
+from opere_rl.errors import OpereError
 from opere_rl.io.mcap import McapSensorWriter
 from opere_rl.messages import Decision
 from opere_rl.io.trajectories import Tick, episode_tensordict
@@ -56,9 +57,17 @@ def live_steps(
     """One episode from ``env.reset(seed=seed)`` until it terminates or truncates, each step yielded as
     soon as it happens. The policy's generator is seeded from ``seed`` too, so the episode is a function
     of ``seed``. With ``writer``, every sensor message and decision goes to it in time order (stamps
-    shifted by ``time_offset_s``), the step's messages before it is yielded."""
+    shifted by ``time_offset_s``), the step's messages before it is yielded.
+
+    Raises:
+        OpereError: the first observation has no valid candidate (no action to take), naming the world.
+    """
     rng = np.random.default_rng([seed, 1])
     observation, _ = env.reset(seed=seed)
+    if not observation[keys.CANDIDATE_MASK].any():
+        x, y = observation[keys.POSE][:2]
+        raise OpereError(f"nothing to explore from the start ({x:.1f}, {y:.1f}) m: the first scan leaves no candidate "
+                         "viewpoint (a start shut in a small closed space?)", env.world.name)
     _record(writer, env, time_offset_s)
     stamp = 0.0
     while True:
