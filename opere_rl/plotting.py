@@ -148,7 +148,7 @@ def signal_figure(gains: Mapping[str, Mapping[str, Mapping[int, Mapping]]], path
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("gain over Time-only (% of its MSE)")
     axes[0, -1].legend(fontsize=7)
-    fig.suptitle("What the observations explain of the return beyond time (95 % intervals over test episodes)", y=1.03)
+    fig.suptitle("What the observations explain of the return beyond time (95 % bootstrap intervals)", y=1.03)
     path = Path(path)
     _save(fig, path)
     plt.close(fig)
