@@ -1,9 +1,12 @@
 """Per-candidate networks for the baselines: one score per candidate viewpoint from the state images and the candidate's features.
 
-The same network is FQE's Q(s, a) (``action_value``), behaviour cloning's
-logits and DICE's ν(s, a) / ζ(s, a): the action set of a state is its K
-candidates, so a score is a function of the state's encoding and of the
-candidate's features (:data:`opere_rl.keys.CANDIDATE_FEATURES`).
+The same network is FQE's Q(s, a) (``action_value``; finite-horizon, it is the
+residual of :class:`~opere_rl.modules.FiniteHorizonCandidateNet`), behaviour
+cloning's logits and DICE's ν(s, a) / ζ(s, a): the action set of a state is its
+K candidates, so a score is a function of the state's encoding (and of any extra
+state features, such as the time left) and of the candidate's features
+(:data:`opere_rl.keys.CANDIDATE_FEATURES`). :func:`~opere_rl.modules.candidate_score_module`
+wraps either as a TensorDict module.
 """
 
 from __future__ import annotations
@@ -83,8 +86,8 @@ class CandidateScoreNet(nn.Module):
         if (extra is None) != (self.extra_features == 0):
             raise TypeError(f"expected an extra input of {self.extra_features} features, got {'none' if extra is None else list(extra.shape)}")
         features = squash_features(candidates.float())
-        state = [enc(img) for enc, img in zip(self.encoders, images)] + ([extra.to(features.dtype)] if extra is not None else [])
-        if state:
-            state = torch.cat(state, dim=-1)
+        parts = [enc(img) for enc, img in zip(self.encoders, images)] + ([extra.to(features.dtype)] if extra is not None else [])
+        if parts:
+            state = torch.cat(parts, dim=-1)
             features = torch.cat([state.unsqueeze(-2).expand(*features.shape[:-1], state.shape[-1]), features], dim=-1)
         return self.output(self.head(features)).squeeze(-1)
