@@ -27,7 +27,7 @@ then the held-out episodes: "holds" / "does not hold" where it excludes 0, else 
 with one seed). The figures, the annotated logs, ``predictions.csv`` and ``value_offline.pt`` are
 the first seed's.
 
-The defaults fit the four radish logs into about 3 minutes a seed on a 2-core CPU:
+The defaults fit the four radish logs into about 4 minutes a seed on a 2-core CPU:
 32-pixel map images, 3 epochs, one torch thread (on a shared 2-core machine a
 second thread made training many times slower, not faster). After training,
 the BatchNorm statistics are recomputed over the training steps: MobileNetV3's
