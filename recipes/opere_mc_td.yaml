@@ -1,5 +1,5 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
-# The default takes 7-16 min per (environment, seed) run on a 2-core CPU, two runs at a time: about 65 min
+# The default takes 6-8 min per (environment, seed) run on a 2-core CPU, two runs at a time: about 42 min
 # for the four environments (the evaluation issue's budget is 15 min); `preset=paper` is the paper's scale.
 defaults:
   - _self_
