@@ -127,11 +127,16 @@ def squared_errors(cfg: DictConfig, train: list, test: list) -> tuple[dict[str, 
     return errors, {name: getattr(p, "alpha", None) for name, p in fitted.items()}
 
 
+def gain_units(groups: list[dict[str, list[torch.Tensor]]], name: str) -> list[list[tuple[float, float]]]:
+    """Per group (the squared errors per test episode by predictor: all test worlds as one group, or a
+    held-out floor plan each), per episode: (``name``'s, Time-only's) summed squared errors, what :func:`gain` reads."""
+    return [[(float(e.sum()), float(b.sum())) for e, b in zip(group[name], group[TIME_ONLY])] for group in groups]
+
+
 def entry(cfg: DictConfig, groups: list[dict[str, list[torch.Tensor]]], name: str) -> dict:
-    """One predictor's MSE over every test row and its gain over Time-only: the mean over ``groups`` (each
-    the squared errors per test episode by predictor: all test worlds as one group, or a held-out floor
-    plan each) of the gain on that group's episodes, with its 95 % bootstrap interval (groups, then episodes)."""
-    units = [[(float(e.sum()), float(b.sum())) for e, b in zip(group[name], group[TIME_ONLY])] for group in groups]
+    """One predictor's MSE over every test row and its gain over Time-only: the mean over ``groups``
+    (:func:`gain_units`) of the gain on that group's episodes, with its 95 % bootstrap interval (groups, then episodes)."""
+    units = gain_units(groups, name)
     gains = [g for g in map(gain, units) if g is not None]  # None: Time-only exact on a group
     return {"mse": float(torch.cat([e for group in groups for e in group[name]]).mean()),
             "gain": sum(gains) / len(gains) if gains else None,
@@ -166,7 +171,7 @@ def plan_scores(cfg: DictConfig, per_plan: list[tuple[list, list]]) -> dict[str,
                 alphas[name].append(fold_alphas[name])
         groups = [by_plan[p] for p in range(len(per_plan))]
         for name in out:
-            per_plan_gain = [entry(cfg, [group], name)["gain"] for group in groups]
+            per_plan_gain = [gain(units) for units in gain_units(groups, name)]
             out[name][n] = {**entry(cfg, groups, name), "per_plan": per_plan_gain, "alpha": alphas[name]}
     return out
 
