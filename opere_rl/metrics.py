@@ -283,3 +283,37 @@ def claim_verdict(ci: list[float] | tuple[float, float] | None, lower_is_better:
     low, high = ci
     better, worse = (high < 0, low > 0) if lower_is_better else (low > 0, high < 0)
     return "holds" if better else "does not hold" if worse else "cannot tell"
+
+
+#: Seeds (groups) a claim needs for a verdict other than "cannot tell": one seed's interval omits the seed-to-seed noise.
+MIN_SEEDS_FOR_A_VERDICT = 2
+
+
+def pooled_fit(metric: Callable[[ArrayLike, ArrayLike], float], key: str, other: str | None = None) -> Callable[[list], float | None]:
+    """A statistic for :func:`bootstrap_interval`: units (dicts holding ``"truth"`` and each method's predictions,
+    [T_i] tensors, e.g. one per episode) → ``metric(predictions, truth)`` of ``key`` over the units' steps together,
+    minus ``other``'s (a paired difference) where given; None where the metric is undefined (its ValueError, e.g. a
+    constant truth on a resample)."""
+
+    def score(units: list[dict], name: str) -> float | None:
+        try:
+            return metric(torch.cat([u[name] for u in units]), torch.cat([u["truth"] for u in units]))
+        except ValueError:
+            return None
+
+    def statistic(units: list[dict]) -> float | None:
+        value = score(units, key)
+        if other is None or value is None:
+            return value
+        base = score(units, other)
+        return None if base is None else value - base
+
+    return statistic
+
+
+def mean_and_interval(groups: list[list], statistic: Callable[[list], float | None], *, seed: int = 0) -> dict:
+    """``{"mean", "ci"}``: the mean over groups (seeds) of ``statistic`` on all of a group's units (None where no
+    group has a finite value) and its :func:`bootstrap_interval` (groups, then units)."""
+    values = [statistic(g) for g in groups if g]
+    present = [v for v in values if v is not None and math.isfinite(v)]
+    return {"mean": float(np.mean(present)) if present else None, "ci": bootstrap_interval(groups, statistic, seed=seed)}

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from opere_rl.atomic import write_atomic
-from opere_rl.metrics import bootstrap_interval, claim_verdict, nrmse, r2_score
+from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, claim_verdict, mean_and_interval, nrmse, pooled_fit, r2_score
 from opere_rl.plotting import ValueTrace, coverage_figure, value_figure
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
 
@@ -46,11 +46,10 @@ def mean_std(values: list[float | None]) -> Stat:
 
 
 def _interval(groups: list[list], statistic: Callable[[list], float | None], seed: int = 0) -> dict[str, Any]:
-    """``{"mean", "ci"}``: the mean over groups of ``statistic`` on all of a group's units, and its bootstrap interval."""
-    values = [statistic(g) for g in groups if g]
-    present = [v for v in values if v is not None and math.isfinite(v)]
-    ci = bootstrap_interval(groups, statistic, seed=seed)
-    return {"mean": round(float(np.mean(present)), 6) if present else None, "ci": None if ci is None else [round(c, 6) for c in ci]}
+    """:func:`~opere_rl.metrics.mean_and_interval`, rounded."""
+    out = mean_and_interval(groups, statistic, seed=seed)
+    return {"mean": None if out["mean"] is None else round(out["mean"], 6),
+            "ci": None if out["ci"] is None else [round(c, 6) for c in out["ci"]]}
 
 
 def _safe(metric: Callable) -> Callable:
@@ -70,18 +69,9 @@ def episode_units(predictions: dict, keys: tuple[str, ...]) -> list[dict[str, to
 
 
 def fit_of(metric: str, key: str, other: str | None = None) -> Callable[[list], float | None]:
-    """units → ``metric`` of ``key``'s predictions against the truth over the units' steps (minus ``other``'s: a paired difference)."""
-    score = _safe(FITS[metric])
-
-    def statistic(units: list[dict]) -> float | None:
-        truth = torch.cat([u["truth"] for u in units])
-        value = score(torch.cat([u[key] for u in units]), truth)
-        if other is None or value is None:
-            return value
-        base = score(torch.cat([u[other] for u in units]), truth)
-        return None if base is None else value - base
-
-    return statistic
+    """units → ``metric`` of ``key``'s predictions against the truth over the units' steps (minus ``other``'s: a
+    paired difference): :func:`~opere_rl.metrics.pooled_fit` of :data:`FITS`' ``metric``."""
+    return pooled_fit(FITS[metric], key, other)
 
 
 def decision_units(run: dict) -> list[dict[str, bool]]:
@@ -201,9 +191,6 @@ def _loop_claim(loops: list[dict], better: str, other: str) -> dict[str, Any]:
     values = [[mission_value(loop, better, "lidar_auc") - mission_value(loop, other, "lidar_auc")] for loop in loops]
     difference = _interval(values, lambda units: float(np.mean(units)))
     return {"verdict": verdict(difference, lower_is_better=False), "lidar_auc_difference": difference}
-
-
-MIN_SEEDS_FOR_A_VERDICT = 2
 
 
 def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:

@@ -29,7 +29,7 @@ from opere_rl.io.convert import carmen_to_mcap
 from opere_rl.io.logs import iter_log_episodes
 from opere_rl.io.mcap import list_topics, stamp_to_ns
 from opere_rl.io.trajectories import ReadReport
-from opere_rl.metrics import bootstrap_interval, claim_verdict, nrmse, r2_score
+from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, claim_verdict, mean_and_interval, nrmse, pooled_fit, r2_score
 from opere_rl.modules import MinEnsembleValue, eval_mode
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
@@ -54,8 +54,6 @@ CLAIMS = {
     "Ours w/ TD predicts better than Coverage-only": ("Ours w/ TD", COVERAGE_ONLY),
     "TD adaptation lowers NRMSE (w/ TD against w/o TD)": ("Ours w/ TD", "Ours w/o TD"),
 }
-#: Training seeds a claim needs for a verdict other than "cannot tell" (one seed's interval omits the seed-to-seed noise).
-MIN_SEEDS_FOR_A_VERDICT = 2
 #: predictions.csv columns of the baselines.
 BASELINE_COLUMNS = {TIME_ONLY: "time_only", COVERAGE_ONLY: "coverage_only"}
 
@@ -264,29 +262,17 @@ def episode_units(truth: torch.Tensor, lengths: Sequence[int], predictions: dict
     return [{m: part[i] for m, part in parts.items()} for i in range(len(lengths))]
 
 
-def nrmse_difference(better: str, other: str):
-    """Units (episodes) → NRMSE of ``better`` − NRMSE of ``other`` over their steps together (None: constant truth)."""
-    def statistic(units: list[dict[str, torch.Tensor]]) -> float | None:
-        truth = torch.cat([u["truth"] for u in units])
-        try:
-            return nrmse(torch.cat([u[better] for u in units]), truth) - nrmse(torch.cat([u[other] for u in units]), truth)
-        except ValueError:
-            return None
-    return statistic
-
-
 def claims(units_by_seed: Sequence[list[dict]], seed: int) -> dict[str, dict]:
     """Each claim of :data:`CLAIMS`: the paired NRMSE difference (claimed better − other), its mean over
-    training seeds and 95 % bootstrap interval (seeds, then held-out episodes), and its verdict
-    ("cannot tell" below :data:`MIN_SEEDS_FOR_A_VERDICT` seeds, whatever the interval)."""
+    training seeds and 95 % bootstrap interval (seeds, then held-out episodes:
+    :func:`~opere_rl.metrics.mean_and_interval`), and its verdict ("cannot tell" below
+    :data:`~opere_rl.metrics.MIN_SEEDS_FOR_A_VERDICT` seeds, whatever the interval)."""
     out = {}
     for name, (better, other) in CLAIMS.items():
-        statistic = nrmse_difference(better, other)
-        values = [v for v in (statistic(units) for units in units_by_seed) if v is not None]
-        ci = bootstrap_interval([list(u) for u in units_by_seed], statistic, seed=seed)
-        verdict = claim_verdict(ci, lower_is_better=True) if len(units_by_seed) >= MIN_SEEDS_FOR_A_VERDICT else "cannot tell"
-        out[name] = {"verdict": verdict,
-                     "nrmse_difference": {"mean": sum(values) / len(values) if values else None, "ci": ci}}
+        difference = mean_and_interval([list(u) for u in units_by_seed], pooled_fit(nrmse, better, other), seed=seed)
+        enough = len(units_by_seed) >= MIN_SEEDS_FOR_A_VERDICT
+        out[name] = {"verdict": claim_verdict(difference["ci"], lower_is_better=True) if enough else "cannot tell",
+                     "nrmse_difference": difference}
     return out
 
 
