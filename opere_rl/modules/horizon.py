@@ -72,7 +72,44 @@ class TimeBaseline(nn.Module):
         return torch.where(time_left > 0, value, torch.zeros_like(value))
 
 
-class FiniteHorizonValueNet(nn.Module):
+class FiniteHorizonNet(nn.Module):
+    """What the finite-horizon value and Q share: the time baseline ``baseline`` b(τ), an image ``residual``
+    (a network with an MLP ``head`` and an ``output`` :class:`~opere_rl.modules.OutputScale`) whose last layer
+    starts at zero, so that the untrained network *is* b, and an output of 0 where τ ≤ 0
+    (:meth:`zero_without_time`). ``relative_units``: the residual is a relative gain on b (its units
+    fitted to G / b(τ) − 1 rather than G − b(τ))."""
+
+    relative_units = False
+
+    def __init__(self, horizon: int, residual: nn.Module):
+        super().__init__()
+        self.baseline = TimeBaseline(horizon)
+        self.residual = residual
+        self.inputs = residual.inputs
+        self._zero_output_layer()
+
+    @property
+    def horizon(self) -> int:
+        return self.baseline.horizon
+
+    def _zero_output_layer(self) -> None:
+        last = self.residual.head[-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+
+    @torch.no_grad()
+    def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
+        """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and set the residual's output units to the
+        std of what b leaves (floored at 1e-3): G − b(τ), or G / b(τ) − 1 where b(τ) > 0 (``relative_units``)."""
+        fit_baseline_and_units(self.baseline, self.residual.output, time_left, returns, relative=self.relative_units)
+
+    @staticmethod
+    def zero_without_time(time_left: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """``value`` where τ > 0, else exactly 0 (``time_left`` broadcast over it)."""
+        return torch.where(time_left > 0, value, torch.zeros_like(value))
+
+
+class FiniteHorizonValueNet(FiniteHorizonNet):
     """V(s, τ) = b(τ) + r(images, τ / horizon) (or b(τ) · (1 + r), ``combine="scale"``), 0 where τ ≤ 0.
 
     ``forward(*images, time_left)``: the images in the order of ``inputs``
@@ -109,34 +146,19 @@ class FiniteHorizonValueNet(nn.Module):
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
         combine: str = "add",
     ):
-        super().__init__()
         if combine not in ("add", "scale"):
             raise ValueError(f"combine must be 'add' or 'scale', got {combine!r}")
+        super().__init__(horizon, DualEncoderValueNet(encoder, pretrained, hidden, inputs, extra_features=1))
         self.combine = combine
-        self.baseline = TimeBaseline(horizon)
-        self.residual = DualEncoderValueNet(encoder, pretrained, hidden, inputs, extra_features=1)
-        self.inputs = self.residual.inputs
-        self._zero_output_layer()
 
     @property
-    def horizon(self) -> int:
-        return self.baseline.horizon
-
-    def _zero_output_layer(self) -> None:
-        last = self.residual.head[-1]
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
+    def relative_units(self) -> bool:
+        return self.combine == "scale"
 
     def reset_parameters(self) -> None:
         """A fresh residual (its output layer zero again); the fitted baseline stays."""
         self.residual.reset_parameters()
         self._zero_output_layer()
-
-    @torch.no_grad()
-    def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
-        """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and set the residual's output units to the
-        std of what b leaves (floored at 1e-3): G − b(τ), or G / b(τ) − 1 where b(τ) > 0 (``"scale"``)."""
-        fit_baseline_and_units(self.baseline, self.residual.output, time_left, returns, relative=self.combine == "scale")
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *images, time_left = inputs
@@ -145,10 +167,10 @@ class FiniteHorizonValueNet(nn.Module):
         time_left = time_left.to(self.baseline.values.dtype)
         expected, residual = self.baseline(time_left), self.residual(*images, extra=time_left / self.horizon)
         value = expected + residual if self.combine == "add" else expected * (1 + residual)
-        return torch.where(time_left > 0, value, torch.zeros_like(value))
+        return self.zero_without_time(time_left, value)
 
 
-class FiniteHorizonCandidateNet(nn.Module):
+class FiniteHorizonCandidateNet(FiniteHorizonNet):
     """Q(s, a_k, τ) = b(τ) + r_k(images, candidates, τ / horizon) ``[..., K]``, 0 where τ ≤ 0: a finite-horizon
     per-candidate score (FQE's Q), the counterpart of :class:`FiniteHorizonValueNet`.
 
@@ -178,21 +200,7 @@ class FiniteHorizonCandidateNet(nn.Module):
         inputs: Sequence[str] = (PIXELS, MAP_IMAGE),
         candidate_features: int = NUM_CANDIDATE_FEATURES,
     ):
-        super().__init__()
-        self.baseline = TimeBaseline(horizon)
-        self.residual = CandidateScoreNet(encoder, pretrained, hidden, inputs, candidate_features, extra_features=1)
-        self.inputs = self.residual.inputs
-        nn.init.zeros_(self.residual.head[-1].weight)
-        nn.init.zeros_(self.residual.head[-1].bias)
-
-    @property
-    def horizon(self) -> int:
-        return self.baseline.horizon
-
-    @torch.no_grad()
-    def fit_targets(self, time_left: torch.Tensor, returns: torch.Tensor) -> None:
-        """Fit b(τ) to ``returns`` [N] at ``time_left`` [N] and the residual's output units to the std of G − b(τ)."""
-        fit_baseline_and_units(self.baseline, self.residual.output, time_left, returns)
+        super().__init__(horizon, CandidateScoreNet(encoder, pretrained, hidden, inputs, candidate_features, extra_features=1))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *images, candidates, time_left = inputs
@@ -200,7 +208,7 @@ class FiniteHorizonCandidateNet(nn.Module):
             raise TypeError(f"expected {len(self.inputs)} images {self.inputs}, the candidates and time_left, got {len(inputs)} inputs")
         time_left = time_left.to(self.baseline.values.dtype)
         scores = self.baseline(time_left) + self.residual(*images, candidates, extra=time_left / self.horizon)
-        return torch.where(time_left > 0, scores, torch.zeros_like(scores))
+        return self.zero_without_time(time_left, scores)
 
 
 @torch.no_grad()
@@ -216,14 +224,10 @@ def fit_baseline_and_units(baseline: TimeBaseline, output: OutputScale, time_lef
     output.set(shift=0.0, scale=max(float(left.std()), 1e-3) if left.numel() > 1 else 1.0)
 
 
-#: The networks :func:`fit_time_baselines` fits.
-FINITE_HORIZON_NETS = (FiniteHorizonValueNet, FiniteHorizonCandidateNet)
-
-
 def fit_time_baselines(module: nn.Module, time_left: torch.Tensor, returns: torch.Tensor) -> int:
-    """``fit_targets`` on every finite-horizon network (:data:`FINITE_HORIZON_NETS`) inside ``module``
-    (each member of an ensemble, a Q network); returns how many there were."""
-    nets = [m for m in module.modules() if isinstance(m, FINITE_HORIZON_NETS)]
+    """``fit_targets`` on every :class:`FiniteHorizonNet` inside ``module`` (each member of an ensemble,
+    a Q network); returns how many there were."""
+    nets = [m for m in module.modules() if isinstance(m, FiniteHorizonNet)]
     for net in nets:
         net.fit_targets(time_left, returns)
     return len(nets)
