@@ -32,6 +32,7 @@ METHOD_COLOURS = {
     "Time-only": "tab:orange",
     "Coverage-only": "tab:cyan",
     "Map-statistics": "darkgoldenrod",
+    "Pose": "darkslateblue",
 }
 
 

@@ -1,12 +1,15 @@
-"""Trivial baselines that any learned value must beat: time-only and coverage-only predictors.
+"""Baselines that any learned value must beat: time-only, coverage-only and pose predictors.
 
-Both learn ``mc_return`` from training trajectories without any image:
+All learn ``mc_return`` from training trajectories without any image:
 
 - :class:`TimeOnlyPredictor`: the mean training return at the same step index;
 - :class:`CoverageOnlyPredictor`: ridge regression on the step, the coverage
   counts C(t), L(t), O(t), the frontier count (and a time-left key where the
   data has one), with squares and pairwise products, its ridge strength chosen
-  by leave-one-episode-out cross-validation on the training data.
+  by leave-one-episode-out cross-validation on the training data;
+- :class:`PosePredictor` (at a site, whose frame every mission shares):
+  Coverage-only's regression with the robot's position added, and Gaussian
+  bumps over the site's positions, alone and times the step.
 
 Data is a flat TensorDict [N] in TorchRL's offline layout (the key contract,
 :mod:`opere_rl.keys`): the steps of one episode contiguous and in time order.
@@ -32,6 +35,7 @@ from opere_rl.mapping import MAP_COLOURS, map_classes
 
 TIME_ONLY = "Time-only"
 COVERAGE_ONLY = "Coverage-only"
+POSE = "Pose"
 MAP_STATISTICS = "Map-statistics"
 
 #: Ridge strengths tried by :class:`CoverageOnlyPredictor`'s cross-validation (0: least squares).
@@ -239,6 +243,32 @@ class _Design:
         return self.expanded(expand(self.base(base)))
 
 
+def position_bumps(xy: torch.Tensor, centres: torch.Tensor, width_m: float) -> torch.Tensor:
+    """float64 [N, B]: exp(−|p − c|² / (2 w²)) of each position ``xy`` [N, 2] at each centre ``centres`` [B, 2]."""
+    return torch.exp(-torch.cdist(xy, centres) ** 2 / (2 * width_m**2))
+
+
+class _PoseDesign:
+    """Coverage-only's design of base features [N, D] (position in the last two columns) and, beside it,
+    Gaussian bumps on a square grid of ``spacing_m`` over the training positions, each alone and times the
+    standardised step (column 0), all standardised on the training rows."""
+
+    def __init__(self, base: torch.Tensor, spacing_m: float):
+        self.quadratic, self.spacing_m = _Design(base), spacing_m
+        low, high = base[:, -2:].min(dim=0).values, base[:, -2:].max(dim=0).values
+        axes = [torch.arange(float(lo), float(hi) + spacing_m, spacing_m, dtype=torch.float64) for lo, hi in zip(low, high)]
+        self.centres = torch.cartesian_prod(*axes).reshape(-1, 2)
+        self.bumps = _Standardiser(self._bumps(base))
+
+    def _bumps(self, base: torch.Tensor) -> torch.Tensor:
+        bumps = position_bumps(base[:, -2:], self.centres, self.spacing_m)
+        step = self.quadratic.base(base)[:, :1]
+        return torch.cat([bumps, bumps * step], dim=1)
+
+    def __call__(self, base: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.quadratic(base), self.bumps(self._bumps(base))], dim=1)
+
+
 class CoverageOnlyPredictor:
     """A small regression of the return on time and coverage counts, no images (with ``map_statistics``,
     also on the map image's class statistics: :class:`MapStatisticsPredictor`).
@@ -292,7 +322,7 @@ class CoverageOnlyPredictor:
         self.step_key, self.return_key, self.episode_key = step_key, return_key, episode_key
         self.alpha: float | None = None
         self.cv_errors: dict[float, float] = {}
-        self.design: _Design | None = None
+        self.design: _Design | _PoseDesign | None = None
         self.weights: torch.Tensor | None = None
         self.intercept = 0.0
 
@@ -336,7 +366,7 @@ class CoverageOnlyPredictor:
                 raise OpereError(f"{self.name}: cross-validation over the ridge strength needs at least 2 training episodes, got 1")
             self.cv_errors = self.cross_validate(base, target, torch.from_numpy(episodes))
             self.alpha = min(self.alphas, key=lambda a: (self.cv_errors[a], -a))
-        self.design = _Design(base)
+        self.design = self.make_design(base)
         self.weights, self.intercept = ridge(self.design(base), target, self.alpha)
         return self
 
@@ -347,11 +377,15 @@ class CoverageOnlyPredictor:
         fold = episodes if self.folds is None else episodes % self.folds
         for held_fold in range(int(fold.max()) + 1):
             held = fold == held_fold
-            design = _Design(base[~held])
+            design = self.make_design(base[~held])
             train, test = design(base[~held]), design(base[held])
             for alpha, (weights, intercept) in zip(self.alphas, ridge_path(train, target[~held], self.alphas)):
                 squared[alpha] += float(((test @ weights + intercept - target[held]) ** 2).sum())
         return {alpha: total / target.shape[0] for alpha, total in squared.items()}
+
+    def make_design(self, base: torch.Tensor) -> _Design:
+        """The design fitted on training base features [N, D] (standardised quadratic terms)."""
+        return _Design(base)
 
     def predict(self, data: TensorDictBase) -> torch.Tensor:
         """float64 [N]: the fitted regression at each row."""
@@ -371,10 +405,42 @@ class MapStatisticsPredictor(CoverageOnlyPredictor):
         super().__init__(map_statistics=True, **kwargs)
 
 
-def fit_baselines(train: TensorDictBase, *, time_left_key: NestedKey | None = None) -> dict[str, TimeOnlyPredictor | CoverageOnlyPredictor]:
-    """``{"Time-only": ..., "Coverage-only": ...}`` fitted on the training trajectories ``train`` [N]
-    (the coverage-only regression uses ``time_left_key`` where given)."""
-    return {
+class PosePredictor(CoverageOnlyPredictor):
+    """Where the robot is, no images: Coverage-only's features with the position (x, y of ``pose`` [N, 3]) added,
+    their quadratic design, and beside it Gaussian bumps of width ``spacing_m`` on a grid of that spacing
+    over the training positions, each alone and times the step (:class:`_PoseDesign`), ridge strength by
+    cross-validation over episodes. Meaningful at a site, whose world frame every mission shares; the
+    strongest predictor here that does not look, it tells whether images carry more than knowing where
+    one is. Keyword arguments as :class:`CoverageOnlyPredictor`'s."""
+
+    name = POSE
+
+    def __init__(self, *, spacing_m: float = 5.0, pose_key: NestedKey = keys.POSE, **kwargs):
+        if not spacing_m > 0:
+            raise ValueError(f"spacing_m must be positive, got {spacing_m}")
+        super().__init__(**kwargs)
+        self.spacing_m, self.pose_key = float(spacing_m), pose_key
+
+    @property
+    def feature_names(self) -> list[str]:
+        return [*super().feature_names, "x", "y"]
+
+    def base_features(self, data: TensorDictBase) -> torch.Tensor:
+        position = torch.from_numpy(_column(data, self.pose_key, (3,))[:, :2])
+        return torch.cat([super().base_features(data), position], dim=1)
+
+    def make_design(self, base: torch.Tensor) -> _PoseDesign:
+        return _PoseDesign(base, self.spacing_m)
+
+
+def fit_baselines(train: TensorDictBase, *, time_left_key: NestedKey | None = None,
+                  pose: bool = False) -> dict[str, TimeOnlyPredictor | CoverageOnlyPredictor]:
+    """``{"Time-only": ..., "Coverage-only": ...}`` (and ``"Pose"`` with ``pose``: at a site) fitted on the
+    training trajectories ``train`` [N] (the regressions use ``time_left_key`` where given)."""
+    baselines = {
         TIME_ONLY: TimeOnlyPredictor().fit(train),
         COVERAGE_ONLY: CoverageOnlyPredictor(time_left_key=time_left_key).fit(train),
     }
+    if pose:
+        baselines[POSE] = PosePredictor(time_left_key=time_left_key).fit(train)
+    return baselines

@@ -31,10 +31,10 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    CHECKPOINTS, RunFolder, barrier, budget, closed_loop_mission, concat_datasets, decision_points, ensemble_predictions,
-    epoch_logger, exploration_fraction, kth_plan, make_adapter, make_env, make_models, make_scorers, online_predictions,
-    online_settings, pick_online_setting, q_state_values, rank, regret_picks, save_atomic, stage_seed, target_scale,
-    train_dice, train_fqe, train_is, train_mc, with_target_probs,
+    CHECKPOINTS, RunFolder, RunLayout, barrier, budget, closed_loop_mission, concat_datasets, decision_points,
+    ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
+    online_settings, pick_online_setting, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
+    target_scale, train_dice, train_fqe, train_is, train_mc, with_target_probs,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
@@ -42,15 +42,13 @@ from opere_rl.data import episodes_of, load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_truth_values
 from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed, simulate_dataset
-from opere_rl.envs.splits import check_env_names, world_seeds
+from opere_rl.envs.splits import check_env_names
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.predictors import fit_baselines
 from opere_rl.training import resolve_device, torch_threads
-
-TEST_SEED_OFFSET = 500_000  # test episodes are simulated under seed + this (never the training seeds)
 
 
 def start_distributed(cfg: DictConfig) -> None:
@@ -69,36 +67,38 @@ def start_distributed(cfg: DictConfig) -> None:
 
 # ---- the stages of one (environment, seed) run ---------------------------------------------------
 def simulated(cfg: DictConfig, folder: RunFolder, env: ExplorationEnv, part: str, policy, episodes: int,
-              sim_seed: int, target: TargetPolicy) -> TensorDictBase:
+              sim_seed: int, target: TargetPolicy, horizon: int) -> TensorDictBase:
     """The dataset [N] of ``episodes`` of ``policy`` in ``env``, simulated through MCAP logs into the run's
-    folder ``part`` (rank 0; reused where present), in memory, with the time left and the target's π."""
+    folder ``part`` (rank 0; reused where present), in memory, with the time left of a ``horizon``-step
+    budget and the target's π."""
     path = folder.path / part
     if rank() == 0 and not path.exists():
         simulate_dataset(env, policy, path, episodes=episodes, seed=sim_seed, gamma=cfg.data.gamma, progress=cfg.progress)
     barrier()
-    data = with_time_left(load_dataset(path / "dataset").storage[:], cfg.env.max_steps)
+    data = with_time_left(load_dataset(path / "dataset").storage[:], horizon)
     return with_target_probs(data, target)
 
 
-def datasets(cfg: DictConfig, folder: RunFolder, env, worlds: dict, target: TargetPolicy, with_kth: bool) -> dict:
-    """Training (behaviour policy, training worlds), validation and test (target policy, their own worlds)
-    and, ``with_kth``, KTH (target policy, the run's real floor plan) datasets; ``env(world)`` makes a world's env."""
-    data, seed = cfg.data, folder.seed
-    train = [simulated(cfg, folder, env(world), f"train_w{world}", BehaviourPolicy(seed * 100 + i), data.train_episodes, seed, target)
-             for i, world in enumerate(worlds["train"])]
-    sets = {"train": concat_datasets(train)}
-    for part, count in (("validation", data.validation_episodes), ("test", data.test_episodes)):
-        sets[part] = concat_datasets([simulated(cfg, folder, env(world), f"{part}_w{world}", target, count, seed + TEST_SEED_OFFSET, target)
-                                      for world in worlds[part]])
-    if with_kth:
-        sets["kth"] = simulated(cfg, folder, env("kth"), "kth", target, cfg.kth.episodes, seed + TEST_SEED_OFFSET, target)
+def datasets(cfg: DictConfig, folder: RunFolder, layout: RunLayout, target: TargetPolicy) -> dict:
+    """Each split of ``layout`` (training: behaviour policy; validation, test and KTH: target policy) as one
+    dataset, its worlds' missions concatenated."""
+    sets = {}
+    for split, missions in layout.splits.items():
+        parts = []
+        for i, (world, policy, count, sim_seed) in enumerate(missions):
+            part = "kth" if world == "kth" else f"{split}_{'site' if world == 'site' else f'w{world}'}"
+            actor = BehaviourPolicy(folder.seed * 100 + i) if policy == "behaviour" else target
+            parts.append(simulated(cfg, folder, layout.env(world), part, actor, count, sim_seed, target, layout.horizon))
+        sets[split] = parts[0] if split == "kth" else concat_datasets(parts)
     return sets
 
 
-def train_models(cfg: DictConfig, folder: RunFolder, train, validation, device: torch.device, logger: CSVLogger) -> dict:
+def train_models(cfg: DictConfig, folder: RunFolder, layout: RunLayout, train, validation, device: torch.device,
+                 logger: CSVLogger) -> dict:
     """Every model by name, fitted on ``train`` (or loaded from its checkpoint): Ours and the single network on
     MC returns with early stopping on ``validation`` (each curve saved before its checkpoint, so that a resumed
-    run that loads the checkpoint finds it), IS, FQE and DICE, and the image-free baselines."""
+    run that loads the checkpoint finds it), IS, FQE and DICE (finite-horizon over ``layout.horizon``), and the
+    image-free baselines (Pose too at a site)."""
     training, b = budget(cfg.train), cfg.baselines
     seed = stage_seed(folder.env_name, folder.seed, "models")
     curves = folder.validation_curves()  # an interrupted run's
@@ -118,9 +118,9 @@ def train_models(cfg: DictConfig, folder: RunFolder, train, validation, device: 
         "FQE": lambda loss: train_fqe(loss, train, training, seed, log("FQE"), cfg.progress),
         "DICE": lambda loss: train_dice(loss, train, training, b, seed, log("DICE"), cfg.progress),
     }
-    untrained = make_models(cfg.model, b, cfg.env.max_steps, seed, target_scale(train.get(keys.MC_RETURN)[:]), device)
+    untrained = make_models(cfg.model, b, layout.horizon, seed, target_scale(train.get(keys.MC_RETURN)[:]), device)
     models = {name: folder.fitted(CHECKPOINTS[name], module, fits[name], seed) for name, module in untrained.items()}
-    models.update(fit_baselines(train))
+    models.update(fit_baselines(train, pose=layout.protocol == "site"))
     return models
 
 
@@ -168,19 +168,20 @@ def predictions(cfg: DictConfig, models: dict, data, episodes, points, online: d
         "IS": ensemble_predictions(models["IS"], data)["value"],
         "FQE": q_state_values(models["FQE"], data),
         "DICE": q_state_values(models["DICE"], data),
-        **{name: models[name].predict(data).float() for name in BASELINES},
+        **{name: models[name].predict(data).float() for name in BASELINES if name in models},
     }
 
 
-def rollout_truth(cfg: DictConfig, env: ExplorationEnv, test, episodes, seed: int, target: TargetPolicy) -> dict:
-    """Rollout values of the target policy at every ``stride``-th test step (``ground_truth=rollouts``)."""
+def rollout_truth(cfg: DictConfig, env: ExplorationEnv, test, episodes, test_seed: int, target: TargetPolicy) -> dict:
+    """Rollout values of the target policy at every ``stride``-th step of the test missions (simulated under
+    ``test_seed``; ``ground_truth=rollouts``)."""
     r = cfg.rollouts
     values, steps = [], []
     for index, episode in enumerate(episodes):
         picks = set(range(0, episode.shape[0], r.stride))
-        states = replay_states(env, episode_seed(seed + TEST_SEED_OFFSET, index), episode.get(keys.ACTION), picks)
+        states = replay_states(env, episode_seed(test_seed, index), episode.get(keys.ACTION), picks)
         truth = ground_truth_values(env, [states[t] for t in sorted(states)], target, r.n, cfg.data.gamma,
-                                    processes=r.processes, seed=stage_seed("gt", seed, index), progress=cfg.progress)
+                                    processes=r.processes, seed=stage_seed("gt", test_seed, index), progress=cfg.progress)
         offset = int(torch.nonzero(test.get(keys.EPISODE)[:] == episode.get(keys.EPISODE)[0])[0])
         steps += [offset + t for t in sorted(states)]
         values += truth.mean.tolist()
@@ -191,7 +192,8 @@ def regret(scorers: dict, points, predictions: dict) -> dict:
     """Each method's picks at the decision points, with the expert's and the logged planner's."""
     picks = {"Frontier": [p["logged"] for p in points], "Ours": predictions["Ours picks"]}
     for method in ("Nearest-frontier", "IS", "FQE", "DICE", *BASELINES):
-        picks[method] = regret_picks(points, scorers[method])
+        if method in scorers:
+            picks[method] = regret_picks(points, scorers[method])
     return {"expert": [p["expert"] for p in points], "margin": [p["margin"] for p in points],
             "where": [[p["episode"], p["step"]] for p in points], "picks": picks}
 
@@ -210,40 +212,45 @@ def planner_margins(cfg: DictConfig, models: dict, train) -> dict[str, float]:
 
 
 def closed_loop(cfg: DictConfig, models: dict, scorers: dict, env: ExplorationEnv, online: dict, margins: dict[str, float],
-                stride_m: float, seed: int, label: str) -> dict:
-    """Coverage over one mission per planner from the same start in ``env`` (world ``label``; Ours adapting online), the
-    learned planners with hysteresis ``margins`` and reconsidering a goal every ``closed_loop.replan_every``
-    cycles (Frontier and Nearest-frontier keep their goal themselves and plan every cycle)."""
-    out, start_seed = {}, stage_seed("closed_loop", seed)
+                stride_m: float, seeds: list[int], label: str) -> dict:
+    """Coverage over one mission per planner and start seed of ``seeds`` in ``env`` (world ``label``; Ours adapting
+    online, from the offline weights at each mission's start), the learned planners with hysteresis ``margins``
+    and reconsidering a goal every ``closed_loop.replan_every`` cycles (Frontier and Nearest-frontier keep
+    their goal themselves and plan every cycle). Returns ``missions``, one ``{planner: mission}`` per seed."""
+    missions = []
     with torch_threads(1):
-        for method in PLANNERS:
-            online_adapter = adapter(cfg, models["Ours"], online) if method == "Ours" else None
-            scorer = value_scorer(online_adapter.module, stride_m) if online_adapter is not None else scorers[method]
-            learned = method in margins
-            out[method] = closed_loop_mission(env, scorer, seed=start_seed, adapter=online_adapter,
-                                              hysteresis=margins.get(method),
-                                              replan_every=cfg.closed_loop.replan_every if learned else 1,
-                                              desc=f"closed loop ({label}): {method}", progress=cfg.progress)
-    return {**out, "hysteresis": margins}
+        for index, start_seed in enumerate(seeds):
+            out = {}
+            for method in PLANNERS:
+                online_adapter = adapter(cfg, models["Ours"], online) if method == "Ours" else None
+                scorer = value_scorer(online_adapter.module, stride_m) if online_adapter is not None else scorers[method]
+                learned = method in margins
+                out[method] = closed_loop_mission(env, scorer, seed=start_seed, adapter=online_adapter,
+                                                  hysteresis=margins.get(method),
+                                                  replan_every=cfg.closed_loop.replan_every if learned else 1,
+                                                  desc=f"closed loop ({label} {index}): {method}", progress=cfg.progress)
+            missions.append(out)
+    return {"missions": missions, "hysteresis": margins}
 
 
 def run(cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger) -> dict:
     """One (environment, seed) run, every stage saved under ``runs/<env>/seed_<seed>`` and reused when present;
     returns its raw results (``{}`` on ranks > 0 under torchrun, which only help train).
 
-    Worlds are split (:func:`opere_rl.envs.splits.world_seeds`): behaviour episodes on the training
-    worlds; validation worlds choose the epoch (early stopping) and the online setting;
-    test worlds, never seen before, and one real KTH floor plan give every reported number.
+    ``cfg.protocol`` lays out the missions (:func:`opere_mc_td_utils.run_layout`): at a site (the paper's),
+    behaviour missions there train, target-policy missions there validate and test, and the closed loop
+    flies the same site; under ``transfer``, training, validation and test worlds are disjoint, plus one
+    real KTH floor plan. Validation chooses the epoch (early stopping) and the online setting; every
+    reported number comes from the test missions (and the KTH plan), never seen before.
     """
     started = time.perf_counter()
     folder = RunFolder(Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}", env_name, seed)
-    worlds, plan, target = world_seeds(seed, cfg.worlds), kth_plan(cfg.kth, seed), TargetPolicy()
-    env = functools.partial(make_env, cfg.env, env_name, seed=seed, kth_plan=plan)
-    test_world = worlds["test"][0]  # hosts regret and closed loop
-    probe = env(test_world)
+    layout, target = run_layout(cfg, env_name, seed), TargetPolicy()
+    probe = layout.env(layout.evaluation_world)
     stride_m = probe.speed_mps * probe.step_dt_s  # metres a cycle: the baselines' travel time to a candidate
-    sets = folder.timed("data", lambda: datasets(cfg, folder, env, worlds, target, plan is not None))
-    models = folder.timed("training", lambda: train_models(cfg, folder, sets["train"], sets["validation"], resolve_device(cfg.device), logger))
+    sets = folder.timed("data", lambda: datasets(cfg, folder, layout, target))
+    models = folder.timed("training", lambda: train_models(cfg, folder, layout, sets["train"], sets["validation"],
+                                                           resolve_device(cfg.device), logger))
     if rank() > 0:
         return {}
 
@@ -253,24 +260,29 @@ def run(cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger) -> dict:
     tuned = stage("tuning.json", lambda: tuning(cfg, models, sets["validation"], folder.validation_curves()), "tuning")
     online, episodes, scorers = tuned["online"], episodes_of(sets["test"]), make_scorers(models, target, stride_m)
     margins = functools.cache(lambda: planner_margins(cfg, models, sets["train"]))
-    points = stage("decisions.pt", lambda: decision_points(env(test_world), episodes, seed + TEST_SEED_OFFSET, cfg.regret, target, cfg.progress), "decisions")
+    evaluation = functools.partial(layout.env, layout.evaluation_world)
+    points = stage("decisions.pt", lambda: decision_points(evaluation(), episodes, layout.test_seed, cfg.regret, target, cfg.progress), "decisions")
     test = stage("predictions.pt", lambda: predictions(cfg, models, sets["test"], episodes, points, online, stride_m), "predictions")
     results = {
-        "worlds": worlds,
+        "protocol": layout.protocol,
+        "worlds": layout.record,
         "tuning": tuned,
         "predictions": test,
         "regret": stage("regret.json", lambda: regret(scorers, points, test), "regret"),
         "closed_loop": stage("closed_loop.json", lambda: closed_loop(
-            cfg, models, scorers, env(test_world, max_steps=cfg.closed_loop.steps), online, margins(), stride_m, seed, str(test_world)), "closed loop"),
+            cfg, models, scorers, evaluation(max_steps=layout.closed_loop_steps), online, margins(), stride_m,
+            layout.closed_loop_seeds, str(layout.evaluation_world)), "closed loop"),
     }
     if "kth" in sets:
-        results["kth_plan"] = Path(plan).parent.name
+        results["kth_plan"] = layout.record["kth"]
         results["kth_predictions"] = stage("kth_predictions.pt", lambda: predictions(
             cfg, models, sets["kth"], episodes_of(sets["kth"]), [], online, stride_m), "predictions")
         results["kth_closed_loop"] = stage("kth_closed_loop.json", lambda: closed_loop(
-            cfg, models, scorers, env("kth", max_steps=cfg.closed_loop.steps), online, margins(), stride_m, seed, "kth"), "closed loop")
+            cfg, models, scorers, layout.env("kth", max_steps=cfg.closed_loop.steps), online, margins(), stride_m,
+            layout.closed_loop_seeds, "kth"), "closed loop")
     if cfg.ground_truth == "rollouts":
-        results["rollout_truth"] = stage("rollout_truth.json", lambda: rollout_truth(cfg, env(test_world), sets["test"], episodes, seed, target), "rollouts")
+        results["rollout_truth"] = stage("rollout_truth.json", lambda: rollout_truth(
+            cfg, evaluation(), sets["test"], episodes, layout.test_seed, target), "rollouts")
     results["seconds"] = {name: round(seconds, 1) for name, seconds in folder.timings.items()}  # per stage (and model trained)
     print(f"[{env_name} seed {seed}] " + ", ".join(f"{k} {v:.0f} s" for k, v in folder.timings.items())
           + f"; {time.perf_counter() - started:.0f} s", flush=True)
@@ -279,6 +291,16 @@ def run(cfg: DictConfig, env_name: str, seed: int, logger: CSVLogger) -> dict:
 
 def check_config(cfg: DictConfig) -> None:
     check_env_names(cfg.envs)
+    if cfg.protocol not in ("site", "transfer"):
+        raise OpereError(f"protocol must be 'site' or 'transfer', got {cfg.protocol!r}", "protocol")
+    if cfg.protocol == "site":
+        site = cfg.site
+        if min(site.behaviour_missions, site.validation_missions, site.test_missions, site.closed_loop_missions) < 1:
+            raise OpereError("site.behaviour_missions, validation_missions, test_missions and closed_loop_missions must be >= 1", "site")
+        if site.starts not in ("fixed", "random"):
+            raise OpereError(f"site.starts must be 'fixed' or 'random', got {site.starts!r}", "site.starts")
+        if site.budget is not None and (not isinstance(site.budget, int) or site.budget < 2):
+            raise OpereError(f"site.budget must be null (each site's own) or an integer >= 2, got {site.budget!r}", "site.budget")
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
     counts = (cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.validation_episodes, cfg.data.test_episodes,

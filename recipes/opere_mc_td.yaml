@@ -1,13 +1,16 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
-# The default takes 6-8 min per (environment, seed) run on a 2-core CPU, two runs at a time: about 42 min
-# for the four environments (the evaluation issue's budget is 15 min); `preset=paper` is the paper's scale.
+# protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
+# missions; its full default run has not yet been timed end to end (see the README). protocol=transfer took
+# 42 min on a 2-core CPU (6-8 min per (environment, seed) run, two at a time). `preset=paper` is the paper's scale.
 defaults:
   - _self_
   - preset: default
 
+protocol: site       # site: the paper's repeated exploration, a value learns each site from its earlier missions;
+                     # transfer: training, validation and test worlds disjoint, plus a KTH floor plan (a building never seen)
 envs: [corridor, room, mine, cave]
-seed: 0              # base seed: run i uses seed + i
-num_seeds: 3         # tables give [mean, std] over these runs and 95 % bootstrap intervals over runs and test episodes
+seed: 0              # base seed: run i uses seed + i (at a site: run i's site)
+num_seeds: 3         # runs per environment (sites); tables give [mean, std] over them and 95 % bootstrap intervals over runs and test missions
 workers: 2           # (environment, seed) runs in parallel processes
 threads: 1           # torch CPU threads per run (online steps always run on one)
 device: cpu          # cpu, cuda or auto (CUDA where available): training, predictions and the online adapter
@@ -15,12 +18,20 @@ output_dir: outputs/opere_mc_td/${now:%Y-%m-%d_%H-%M-%S}
 ground_truth: episode  # episode: per-state MC return of the test episode (the paper's); rollouts: also rollout values
 progress: true
 
-worlds:              # procedural worlds per run (world seeds, disjoint across splits and runs)
+site:                # protocol=site: one site (a procedural world, opere_rl.envs.sites.SITE_SPECS) per run
+  behaviour_missions: 12   # training: behaviour-policy missions from the site's start (the paper: 10-15)
+  validation_missions: 2   # target-policy missions choosing epochs and the online setting
+  test_missions: 4         # target-policy missions for every reported number (seeds of their own)
+  closed_loop_missions: 4  # closed-loop missions per planner from the site's start (seeds of their own)
+  starts: fixed            # fixed: every mission from the site's one start pose; random: a start drawn per mission
+  budget: null             # decision steps per mission (null: the site's own, 100 = 50 s)
+
+worlds:              # protocol=transfer: procedural worlds per run (world seeds, disjoint across splits and runs)
   train: 4           # behaviour episodes are simulated in each
   validation: 1      # every tunable setting (epochs, online lr) is chosen here
   test: 1            # never seen before the final evaluation; the first also hosts regret and closed loop
 
-kth:                 # a real floor plan per run, a separate test set (skipped where the data folder is absent)
+kth:                 # protocol=transfer: a real floor plan per run, a separate test set (skipped where the data folder is absent)
   folder: null       # null: floorplans/kth in the project's shared data beside the checkout ($OPERE_SHARED_DATA overrides)
   plans: [50052749, 50052750, 50052751, 50052752]
   episodes: 1
@@ -28,9 +39,9 @@ kth:                 # a real floor plan per run, a separate test set (skipped w
 env:
   camera_size: 32
   map_size: 32
-  max_steps: 100     # steps of 0.5 s per simulated episode
+  max_steps: 100     # protocol=transfer: steps of 0.5 s per simulated episode
 
-data:
+data:                     # *_episodes: protocol=transfer
   train_episodes: 1       # behaviour-policy episodes per training world
   validation_episodes: 1  # target-policy episodes per validation world
   test_episodes: 2        # target-policy episodes per test world
@@ -75,7 +86,7 @@ regret:
   processes: 1
 
 closed_loop:
-  steps: 60          # mission length (steps of 0.5 s), the same for every planner
+  steps: 60          # protocol=transfer: mission length (steps of 0.5 s), the same for every planner (at a site: its budget)
   hysteresis: 0.1    # learned planners keep their goal unless another scores this × the std of their own values on the training states higher (fixed a priori, not tuned)
   replan_every: 4    # learned planners reconsider a goal they still pursue every this many cycles (2 m of driving; fixed a priori, not tuned)
 

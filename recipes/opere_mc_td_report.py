@@ -10,7 +10,6 @@ episodes (or decisions) within each (:func:`opere_rl.metrics.bootstrap_interval`
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -19,17 +18,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from opere_rl.atomic import write_atomic
+from opere_rl.atomic import write_results
 from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, claim_verdict, mean_and_interval, nrmse, pooled_fit, r2_score
 from opere_rl.plotting import ValueTrace, coverage_figure, value_figure
-from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY
+from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY
 
-BASELINES = (TIME_ONLY, COVERAGE_ONLY)
-METHODS = ("IS", "FQE", "DICE", "Ours", *BASELINES)  # table 1
+BASELINES = (TIME_ONLY, COVERAGE_ONLY, POSE)  # image-free; Pose only at a site (a run's predictions hold those it has)
+LEARNED = ("IS", "FQE", "DICE", "Ours")
 PLANNERS = ("Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours")  # table 3 (closed loop)
-PICKERS = (*PLANNERS, *BASELINES)  # table 2 (regret)
-ABLATIONS = {"w/o TD": "w/o TD", "w/ TD": "Ours", "single network": "single network", TIME_ONLY: TIME_ONLY, COVERAGE_ONLY: COVERAGE_ONLY}
-CLOSED_LOOP = ("lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls", "reversals", "revisits")
+ABLATIONS = {"w/o TD": "w/o TD", "w/ TD": "Ours", "single network": "single network"}  # table 4, then the baselines
+CLOSED_LOOP = ("lidar", "camera", "lidar_auc", "camera_auc", "lidar_time_to_70", "goal_switches", "stalls", "reversals", "revisits")
 FITS = {"nrmse": nrmse, "r2": r2_score}
 LOWER_IS_BETTER = {"nrmse": True, "r2": False, "regret": True, "lidar_auc": False}
 
@@ -74,10 +72,25 @@ def fit_of(metric: str, key: str, other: str | None = None) -> Callable[[list], 
     return pooled_fit(FITS[metric], key, other)
 
 
+def baselines_of(runs: list[dict]) -> tuple[str, ...]:
+    """The image-free baselines the runs predicted with (Pose only at a site), in :data:`BASELINES` order."""
+    return tuple(b for b in BASELINES if b in runs[0]["predictions"])
+
+
+def methods_of(runs: list[dict]) -> tuple[str, ...]:
+    """Table 1's rows: the learned estimators, then the runs' baselines."""
+    return (*LEARNED, *baselines_of(runs))
+
+
+def pickers_of(runs: list[dict]) -> tuple[str, ...]:
+    """Table 2's rows: the planners, then the runs' baselines."""
+    return (*PLANNERS, *baselines_of(runs))
+
+
 def decision_units(run: dict) -> list[dict[str, bool]]:
     """Per decision point: whether each picker chose other than the expert."""
     regret = run["regret"]
-    return [{p: regret["picks"][p][i] != e for p in PICKERS} for i, e in enumerate(regret["expert"])]
+    return [{p: picks[i] != e for p, picks in regret["picks"].items()} for i, e in enumerate(regret["expert"])]
 
 
 def wrong_rate(picker: str, other: str | None = None) -> Callable[[list], float | None]:
@@ -89,9 +102,28 @@ def wrong_rate(picker: str, other: str | None = None) -> Callable[[list], float 
     return statistic
 
 
-def mission_value(run_loop: dict, planner: str, key: str) -> float:
-    value = run_loop[planner][key]
+def mission_value(mission: dict, planner: str, key: str) -> float:
+    """One closed-loop mission's figure ``key`` for ``planner`` (a coverage curve's last value)."""
+    value = mission[planner][key]
     return float(value[-1] if isinstance(value, list) else value)
+
+
+def loop_units(loop: dict, planner: str, key: str, other: str | None = None) -> list[float]:
+    """Per closed-loop mission of one run: ``planner``'s figure ``key`` (minus ``other``'s: a paired difference)."""
+    return [mission_value(m, planner, key) - (mission_value(m, other, key) if other else 0.0) for m in loop["missions"]]
+
+
+def mean_of_units(units: list[float]) -> float:
+    return float(np.mean(units))
+
+
+def rollout_units(run: dict, keys: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """The run's predictions at its rollout states (``ground_truth=rollouts``), as :func:`episode_units` reads
+    them: ``truth`` the rollout value V^π(s), ``mc_return`` the mission's return there, ``keys``' predictions."""
+    steps = torch.tensor(run["rollout_truth"]["steps"], dtype=torch.long)
+    predictions = run["predictions"]
+    return {"truth": torch.tensor(run["rollout_truth"]["values"], dtype=torch.float64), "mc_return": predictions["truth"][steps],
+            "episode": predictions["episode"][steps], **{k: predictions[k][steps] for k in keys}}
 
 
 # ---- tables ----------------------------------------------------------------------------------------
@@ -110,37 +142,65 @@ def _fit_table(runs: list[dict], rows: dict[str, str], source: str) -> dict[str,
 
 def _regret_table(runs: list[dict]) -> dict[str, dict]:
     groups = [decision_units(run) for run in runs]
-    return {p: {"regret": mean_std([wrong_rate(p)(g) for g in groups]), "regret_ci": _interval(groups, wrong_rate(p))} for p in PICKERS}
+    return {p: {"regret": mean_std([wrong_rate(p)(g) for g in groups]), "regret_ci": _interval(groups, wrong_rate(p))}
+            for p in pickers_of(runs)}
 
 
 def _closed_loop_table(loops: list[dict]) -> dict[str, dict]:
+    """Each planner's closed-loop figures: the mean over each run's missions, then [mean, std] over runs, and the
+    interval over runs then missions."""
     table = {}
     for planner in PLANNERS:
         table[planner] = {}
         for key in CLOSED_LOOP:
-            values = [[mission_value(loop, planner, key)] for loop in loops]
-            table[planner][key] = mean_std([v[0] for v in values])
-            table[planner][f"{key}_ci"] = _interval(values, lambda units: float(np.mean(units)))
+            values = [loop_units(loop, planner, key) for loop in loops]
+            table[planner][key] = mean_std([mean_of_units(v) for v in values])
+            table[planner][f"{key}_ci"] = _interval(values, mean_of_units)
     return table
 
 
+def headroom_share(units: list[dict]) -> float | None:
+    """The share of Time-only's squared error against the missions' returns that the true value (the rollouts'
+    mean) removes, over the units' rollout states: 1 − Σ(V^π − G)² / Σ(Time-only − G)²."""
+    if not units:
+        return None
+    g = torch.cat([u["mc_return"] for u in units]).double()
+    true = torch.cat([u["truth"] for u in units]).double()
+    time_only = torch.cat([u[TIME_ONLY] for u in units]).double()
+    baseline = float(((time_only - g) ** 2).sum())
+    return None if baseline == 0 else 1.0 - float(((true - g) ** 2).sum()) / baseline
+
+
+def _rollout_tables(runs: list[dict]) -> tuple[dict[str, dict], dict[str, Any]]:
+    """Table 1 against the rollout values V^π(s) at the rollout states, and the headroom there
+    (:func:`headroom_share`), each with intervals over runs then test missions."""
+    methods = methods_of(runs)
+    rolled = [{"predictions": rollout_units(run, methods)} for run in runs]
+    groups = [episode_units(r["predictions"], (*methods, "mc_return")) for r in rolled]
+    headroom = {"share": mean_std([headroom_share(g) for g in groups]), "share_ci": _interval(groups, headroom_share),
+                "states": sum(len(r["predictions"]["truth"]) for r in rolled)}
+    return _fit_table(rolled, {m: m for m in methods}, "predictions"), headroom
+
+
 def aggregate(raw: dict[str, list[dict]], cfg) -> dict[str, Any]:
-    """The four tables (``[mean, std]`` over seeds, and intervals), on the test worlds and the KTH plans, and the claims."""
-    results: dict[str, Any] = {"table1": {}, "table2": {}, "table3": {}, "table4": {}}
+    """The four tables (``[mean, std]`` over seeds, and intervals) on the test missions (and the KTH plans), and the
+    claims; ``protocol`` first."""
+    results: dict[str, Any] = {"protocol": cfg.protocol, "table1": {}, "table2": {}, "table3": {}, "table4": {}}
     for env, runs in raw.items():
-        results["table1"][env] = _fit_table(runs, {m: m for m in METHODS}, "predictions")
+        baselines = baselines_of(runs)
+        results["table1"][env] = _fit_table(runs, {m: m for m in methods_of(runs)}, "predictions")
         results["table2"][env] = _regret_table(runs)
         results["table3"][env] = _closed_loop_table([r["closed_loop"] for r in runs])
-        results["table4"][env] = _fit_table(runs, ABLATIONS, "predictions")
+        results["table4"][env] = _fit_table(runs, {**ABLATIONS, **{b: b for b in baselines}}, "predictions")
         results.setdefault("drift", {})[env] = _drift_table(runs)
         kth = [r for r in runs if "kth_predictions" in r]
         if kth:
-            results.setdefault("table1_kth", {})[env] = _fit_table(kth, {m: m for m in METHODS}, "kth_predictions")
+            results.setdefault("table1_kth", {})[env] = _fit_table(kth, {m: m for m in methods_of(kth)}, "kth_predictions")
             results.setdefault("table3_kth", {})[env] = _closed_loop_table([r["kth_closed_loop"] for r in kth])
         if cfg.ground_truth == "rollouts":
-            results.setdefault("table1_rollouts", {})[env] = _rollout_table(runs)
+            results.setdefault("table1_rollouts", {})[env], results.setdefault("headroom", {})[env] = _rollout_tables(runs)
         results.setdefault("tuning", {})[env] = [r["tuning"] for r in runs]
-        results.setdefault("worlds", {})[env] = [{**r["worlds"], "kth": r.get("kth_plan")} for r in runs]
+        results.setdefault("worlds", {})[env] = [r["worlds"] for r in runs]
     results["claims"] = claims(raw)
     return results
 
@@ -164,17 +224,6 @@ def _drift_table(runs: list[dict]) -> dict[str, dict]:
     return table
 
 
-def _rollout_table(runs: list[dict]) -> dict[str, dict]:
-    table = {}
-    for method in METHODS:
-        scores = []
-        for run in runs:
-            steps = torch.tensor(run["rollout_truth"]["steps"], dtype=torch.long)
-            scores.append({m: _safe(f)(run["predictions"][method][steps], torch.tensor(run["rollout_truth"]["values"])) for m, f in FITS.items()})
-        table[method] = {m: mean_std([s[m] for s in scores]) for m in FITS}
-    return table
-
-
 # ---- claims ----------------------------------------------------------------------------------------
 def verdict(difference: dict[str, Any], lower_is_better: bool) -> str:
     """:func:`~opere_rl.metrics.claim_verdict` of a ``{"mean", "ci"}`` difference."""
@@ -187,10 +236,9 @@ def _fit_claim(runs: list[dict], source: str, better: str, other: str) -> dict[s
     return {"verdict": verdict(difference, lower_is_better=True), "nrmse_difference": difference}
 
 
-def _loop_claim(loops: list[dict], better: str, other: str) -> dict[str, Any]:
-    values = [[mission_value(loop, better, "lidar_auc") - mission_value(loop, other, "lidar_auc")] for loop in loops]
-    difference = _interval(values, lambda units: float(np.mean(units)))
-    return {"verdict": verdict(difference, lower_is_better=False), "lidar_auc_difference": difference}
+def _loop_claim(loops: list[dict], better: str, other: str, key: str = "lidar_auc") -> dict[str, Any]:
+    difference = _interval([loop_units(loop, better, key, other) for loop in loops], mean_of_units)
+    return {"verdict": verdict(difference, lower_is_better=False), f"{key}_difference": difference}
 
 
 def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
@@ -198,11 +246,13 @@ def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
     from fewer than :data:`MIN_SEEDS_FOR_A_VERDICT` seeds, whatever the interval)."""
     out: dict[str, dict[str, dict]] = {}
     for env, runs in raw.items():
+        where = "at the site" if runs[0].get("protocol") == "site" else "test world"
+        baselines = baselines_of(runs)
         kth_runs = [r for r in runs if "kth_predictions" in r]
         entries = {
-            **{f"Ours predicts better than {m} (NRMSE)": _fit_claim(runs, "predictions", "Ours", m) for m in ("IS", "FQE", "DICE", *BASELINES)},
+            **{f"Ours predicts better than {m} (NRMSE)": _fit_claim(runs, "predictions", "Ours", m) for m in ("IS", "FQE", "DICE", *baselines)},
             **{f"Ours predicts better than {m} on the KTH plan (NRMSE)": _fit_claim(kth_runs, "kth_predictions", "Ours", m)
-               for m in BASELINES if kth_runs},
+               for m in baselines if kth_runs},
             "TD adaptation lowers NRMSE (w/ TD against w/o TD)": _fit_claim(runs, "predictions", "Ours", "w/o TD"),
             "the ensemble predicts better than a single network (both with TD)": _fit_claim(runs, "predictions", "Ours", "single network"),
         }
@@ -210,7 +260,12 @@ def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
         difference = _interval(groups, wrong_rate("Ours", "Frontier"))
         entries["Ours' decision regret is below Frontier's"] = {"verdict": verdict(difference, True), "regret_difference": difference}
         for other in ("Frontier", "Nearest-frontier"):
-            entries[f"the value-guided planner covers more than {other} (LiDAR AUC, test world)"] = _loop_claim([r["closed_loop"] for r in runs], "Ours", other)
+            loops = [r["closed_loop"] for r in runs]
+            entries[f"the value-guided planner covers more than {other} (LiDAR AUC, {where})"] = _loop_claim(loops, "Ours", other)
+            if where == "at the site":
+                for sensor in ("lidar", "camera"):
+                    entries[f"the value-guided planner ends with more {sensor} coverage than {other} ({where})"] = _loop_claim(
+                        loops, "Ours", other, sensor)
             if kth_runs:
                 entries[f"the value-guided planner covers more than {other} (LiDAR AUC, KTH plan)"] = _loop_claim([r["kth_closed_loop"] for r in kth_runs], "Ours", other)
         for name, entry in entries.items():
@@ -222,14 +277,15 @@ def claims(raw: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
 
 # ---- figures ------------------------------------------------------------------------------------
 def figures(raw: dict[str, list[dict]], cfg, folder: Path) -> list[Path]:
-    """Fig. 4 (first seed, first test episode of each environment) and closed-loop coverage over time (bands over seeds)."""
+    """Fig. 4 (first seed, first test mission of each environment) and closed-loop coverage over time (bands over every
+    mission of every seed)."""
     traces = {}
     for env, runs in raw.items():
         p = runs[0]["predictions"]
         first = p["episode"] == p["episode"][0]
         traces[env] = ValueTrace(
             x=p["x"][first].numpy(), truth=p["truth"][first].numpy(),
-            predictions={m: p[m][first].numpy() for m in ("IS", "FQE", "DICE", *BASELINES, "w/o TD", "Ours")},
+            predictions={m: p[m][first].numpy() for m in ("IS", "FQE", "DICE", *baselines_of(runs), "w/o TD", "Ours")},
             members=p["Ours members"][first].numpy(),
         )
     coverage = {}
@@ -237,7 +293,8 @@ def figures(raw: dict[str, list[dict]], cfg, folder: Path) -> list[Path]:
         for label, key in ((env, "closed_loop"), (f"{env} (KTH plan)", "kth_closed_loop")):
             loops = [r[key] for r in runs if key in r]
             if loops:
-                coverage[label] = {planner: {s: [loop[planner][s] for loop in loops] for s in ("camera", "lidar")} for planner in PLANNERS}
+                coverage[label] = {planner: {s: [m[planner][s] for loop in loops for m in loop["missions"]] for s in ("camera", "lidar")}
+                                   for planner in PLANNERS}
     return [
         value_figure(traces, folder / "value_vs_exploration.png"),
         coverage_figure(coverage, 0.5, folder / "closed_loop_coverage.png"),
@@ -262,13 +319,13 @@ def _fit_lines(table: dict, rows: tuple[str, ...], title: str) -> list[str]:
 
 
 def _loop_lines(table: dict, title: str) -> list[str]:
-    lines = [title, "", "| env | planner | LiDAR | camera | LiDAR AUC (s) | camera AUC (s) | goal switches | stalls | reversals | revisits |",
-             "|---" * 10 + "|"]
+    lines = [title, "", "| env | planner | LiDAR | camera | LiDAR AUC (s) | camera AUC (s) | time to 70 % LiDAR (s) | goal switches "
+             "| stalls | reversals | revisits |", "|---" * 11 + "|"]
     for env, row in table.items():
         for p in PLANNERS:
             lines.append(f"| {env} | {p} | {_cell(row[p], 'lidar')} | {_cell(row[p], 'camera')} | {_cell(row[p], 'lidar_auc', 1)} | "
-                         f"{_cell(row[p], 'camera_auc', 1)} | {_cell(row[p], 'goal_switches', 1)} | {_cell(row[p], 'stalls', 1)} | "
-                         f"{_cell(row[p], 'reversals', 1)} | {_cell(row[p], 'revisits', 2)} |")
+                         f"{_cell(row[p], 'camera_auc', 1)} | {_cell(row[p], 'lidar_time_to_70', 1)} | {_cell(row[p], 'goal_switches', 1)} | "
+                         f"{_cell(row[p], 'stalls', 1)} | {_cell(row[p], 'reversals', 1)} | {_cell(row[p], 'revisits', 2)} |")
     return lines + [""]
 
 
@@ -280,31 +337,40 @@ def _drift_lines(table: dict) -> list[str]:
     return lines + [""]
 
 
+#: What the tables' test data are, by protocol.
+WHERE = {"site": "test missions at the sites (each site's own earlier missions trained the models)",
+         "transfer": "test worlds (never seen in training or tuning)"}
+
+
 def markdown(results: dict[str, Any], raw: dict[str, list[dict]]) -> str:
     """The tables and the verdicts, as Markdown."""
     seeds = len(next(iter(raw.values())))
-    lines = ["# OPERE on the procedural worlds", "",
-             f"Mean over {seeds} seed(s) [95 % bootstrap interval over seeds and test episodes]; test worlds never seen in training "
-             f"or tuning; {results['seconds']:.0f} s in all.", ""]
-    lines += _fit_lines(results["table1"], METHODS, "## Table 1: value prediction on the test worlds (NRMSE ↓ / R² ↑ against the per-state MC return)")
+    first = next(iter(raw.values()))
+    methods, pickers, where = methods_of(first), pickers_of(first), WHERE[results["protocol"]]
+    title = "at sites explored before (the paper's protocol)" if results["protocol"] == "site" else "on worlds never seen (transfer)"
+    lines = [f"# OPERE on the procedural worlds, {title}", "",
+             f"Mean over {seeds} seed(s) [95 % bootstrap interval over seeds and test missions]; {where}; "
+             f"{results['seconds']:.0f} s in all.", ""]
+    lines += _fit_lines(results["table1"], methods, f"## Table 1: value prediction on the {where} (NRMSE ↓ / R² ↑ against the per-state MC return)")
+    if "table1_rollouts" in results:
+        lines += _fit_lines(results["table1_rollouts"], methods, "## Table 1 against the rollout values V^π(s) of the target policy (NRMSE ↓ / R² ↑)")
+        lines += ["What a perfect value (the rollouts' mean) removes of Time-only's squared error against the missions' returns, "
+                  "at the same states (the headroom):", ""]
+        lines += [f"- {env}: {_cell(row, 'share', 2)} over {row['states']} states" for env, row in results["headroom"].items()] + [""]
     if "table1_kth" in results:
-        lines += _fit_lines(results["table1_kth"], METHODS, "## Table 1 on the KTH floor plans (a model per environment; NRMSE ↓ / R² ↑)")
-    lines += ["## Table 2: normalised decision regret at branching points of the test worlds (wrong picks / decisions ↓)", "",
-              "| env | decisions | " + " | ".join(PICKERS) + " |", "|---" * (2 + len(PICKERS)) + "|"]
+        lines += _fit_lines(results["table1_kth"], methods, "## Table 1 on the KTH floor plans (a model per environment; NRMSE ↓ / R² ↑)")
+    lines += [f"## Table 2: normalised decision regret at branching points of the {where} (wrong picks / decisions ↓)", "",
+              "| env | decisions | " + " | ".join(pickers) + " |", "|---" * (2 + len(pickers)) + "|"]
     for env, row in results["table2"].items():
         n = sum(len(r["regret"]["expert"]) for r in raw[env])
-        lines.append(f"| {env} | {n} | " + " | ".join(_cell(row[p], "regret", 2) for p in PICKERS) + " |")
+        lines.append(f"| {env} | {n} | " + " | ".join(_cell(row[p], "regret", 2) for p in pickers) + " |")
     lines += [""]
-    lines += _loop_lines(results["table3"], "## Table 3: closed loop on the test worlds (coverage at the end ↑, areas under the coverage curves ↑)")
+    loop_where = "at the sites, from their start poses" if results["protocol"] == "site" else "on the test worlds"
+    lines += _loop_lines(results["table3"], f"## Table 3: closed loop {loop_where} (coverage at the end ↑, areas under the coverage curves ↑)")
     if "table3_kth" in results:
         lines += _loop_lines(results["table3_kth"], "## Table 3 on the KTH floor plans")
-    lines += _fit_lines(results["table4"], tuple(ABLATIONS), "## Table 4: ablation and baselines (NRMSE ↓ / R² ↑)")
+    lines += _fit_lines(results["table4"], (*ABLATIONS, *baselines_of(first)), "## Table 4: ablation and baselines (NRMSE ↓ / R² ↑)")
     lines += _drift_lines(results["drift"])
-    if "table1_rollouts" in results:
-        lines += ["## Table 1 against rollout values of the target policy (NRMSE, R²: mean ± std)", ""]
-        for env, row in results["table1_rollouts"].items():
-            lines.append(f"- {env}: " + ", ".join(f"{m} {row[m]['nrmse'][0]:.3f} / {row[m]['r2'][0]:.2f}" for m in METHODS if row[m]["nrmse"][0] is not None))
-        lines += [""]
     lines += ["## Claims (holds / does not hold / cannot tell, from the 95 % interval of the paired difference)", "",
               "| claim | " + " | ".join(raw) + " |", "|---" * (1 + len(raw)) + "|"]
     for claim, per_env in results["claims"].items():
@@ -316,7 +382,6 @@ def markdown(results: dict[str, Any], raw: dict[str, list[dict]]) -> str:
 def write_report(results: dict[str, Any], raw: dict[str, list[dict]], folder: Path) -> str:
     """results.json and results.md into ``folder``; returns the Markdown."""
     folder.mkdir(parents=True, exist_ok=True)
-    write_atomic(folder / "results.json", json.dumps(results, indent=1))
     text = markdown(results, raw)
-    write_atomic(folder / "results.md", text)
+    write_results(folder, results, text)
     return text

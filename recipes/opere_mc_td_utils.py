@@ -17,6 +17,7 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,8 @@ from opere_rl.envs.value_planning import (
 )
 from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed
+from opere_rl.envs.sites import SITE_SPECS, mission_reset_seeds, mission_seeds, site_env, site_seed
+from opere_rl.envs.splits import world_seeds
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
     MinEnsembleValue, candidate_score_module, eval_mode,
@@ -48,7 +51,8 @@ from opere_rl.objectives.bc import write_action_log_prob
 from opere_rl.objectives.fqe import fqe_state_value
 from opere_rl.metrics import nrmse, path_reversals, path_revisits
 from opere_rl.online import OnlineTDAdapter
-from opere_rl.predictors import COVERAGE_ONLY, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
+from opere_rl.messages import Pose2D
+from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.seeding import seeded
 from opere_rl.training import OfflineTraining, module_device, train_offline
 from shared_data import floor_plan_folder
@@ -343,6 +347,80 @@ def make_env(env_cfg, env_name: str, world: str | int, *, seed: int, kth_plan: s
     return ExplorationEnv(env_name, world_seed=int(world), **common)
 
 
+#: Test missions of the transfer protocol are simulated under seed + this (never a training seed).
+TEST_SEED_OFFSET = 500_000
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """Where one (environment, seed) run's missions happen, under either protocol.
+
+    ``env(world, max_steps)`` makes the env of a world (``world``: a procedural world seed, ``"kth"``, or
+    ``"site"``); ``splits`` holds each dataset's missions as ``(world, policy, count, simulation seed)``
+    (``policy``: ``"behaviour"`` or ``"target"``; the training split may list several worlds);
+    ``evaluation_world`` hosts the regret's decision points (replaying the test missions, simulated under
+    ``test_seed``) and the closed loop, whose missions start from ``closed_loop_seeds`` and last
+    ``closed_loop_steps``; ``horizon`` is the missions' budget (what ``time_left`` counts down from);
+    ``record`` is what results.json keeps of the worlds.
+    """
+
+    protocol: str
+    env: Callable[..., ExplorationEnv]
+    horizon: int
+    splits: dict[str, list[tuple[Any, str, int, int]]]
+    evaluation_world: Any
+    test_seed: int
+    closed_loop_seeds: list[int]
+    closed_loop_steps: int
+    record: dict[str, Any]
+
+
+def transfer_layout(cfg, env_name: str, seed: int) -> RunLayout:
+    """Disjoint training, validation and test worlds (:func:`~opere_rl.envs.splits.world_seeds`), one behaviour
+    episode set per training world, and a KTH plan where present: a building never seen. The first test world
+    hosts regret and one closed-loop mission of ``closed_loop.steps``."""
+    worlds, plan = world_seeds(seed, cfg.worlds), kth_plan(cfg.kth, seed)
+    data = cfg.data
+    splits = {
+        "train": [(w, "behaviour", data.train_episodes, seed) for w in worlds["train"]],
+        "validation": [(w, "target", data.validation_episodes, seed + TEST_SEED_OFFSET) for w in worlds["validation"]],
+        "test": [(w, "target", data.test_episodes, seed + TEST_SEED_OFFSET) for w in worlds["test"]],
+    }
+    if plan is not None:
+        splits["kth"] = [("kth", "target", cfg.kth.episodes, seed + TEST_SEED_OFFSET)]
+    env = partial(make_env, cfg.env, env_name, seed=seed, kth_plan=plan)
+    record = {**worlds, "kth": Path(plan).parent.name if plan else None}
+    return RunLayout("transfer", env, cfg.env.max_steps, splits, worlds["test"][0], seed + TEST_SEED_OFFSET,
+                     [stage_seed("closed_loop", seed)], cfg.closed_loop.steps, record)
+
+
+def site_layout(cfg, env_name: str, seed: int) -> RunLayout:
+    """The paper's protocol at run ``seed``'s site (:mod:`opere_rl.envs.sites`): behaviour missions from the site's
+    start train, target-policy missions under seeds of their own validate and test, and the closed loop flies
+    ``site.closed_loop_missions`` further missions there; every mission has the site's budget."""
+    spec = SITE_SPECS[env_name]
+    budget = int(cfg.site.budget or spec.budget)
+    seeds, site = mission_seeds(seed), cfg.site
+    splits = {
+        "train": [("site", "behaviour", site.behaviour_missions, seeds["train"])],
+        "validation": [("site", "target", site.validation_missions, seeds["validation"])],
+        "test": [("site", "target", site.test_missions, seeds["test"])],
+    }
+    closed_loop = mission_reset_seeds(seed, {"closed_loop": site.closed_loop_missions})["closed_loop"]
+
+    def env(world: Any, max_steps: int | None = None) -> ExplorationEnv:
+        return site_env(env_name, seed, budget=max_steps or budget, random_start=site.starts == "random",
+                        camera_size=cfg.env.camera_size, map_size=cfg.env.map_size)
+
+    record = {"site": site_seed(seed), "size": dict(spec.world), "budget": budget, "missions": seeds, "starts": site.starts}
+    return RunLayout("site", env, budget, splits, "site", seeds["test"], closed_loop, budget, record)
+
+
+def run_layout(cfg, env_name: str, seed: int) -> RunLayout:
+    """The run's layout under ``cfg.protocol``."""
+    return (site_layout if cfg.protocol == "site" else transfer_layout)(cfg, env_name, seed)
+
+
 #: Each model's checkpoint name (``checkpoints/<name>.pt``).
 CHECKPOINTS = {"Ours": "ours", "single network": "single", "IS": "is", "FQE": "fqe", "DICE": "dice"}
 
@@ -384,7 +462,7 @@ def make_scorers(models: dict, target: CandidatePolicy, stride_m: float) -> dict
         "IS": value_scorer(models["IS"], stride_m),
         "FQE": q_scorer(models["FQE"]),
         "DICE": q_scorer(models["DICE"]),
-        **{name: predictor_scorer(models[name], stride_m) for name in (TIME_ONLY, COVERAGE_ONLY)},
+        **{name: predictor_scorer(models[name], stride_m) for name in (TIME_ONLY, COVERAGE_ONLY, POSE) if name in models},
     }
 
 
@@ -606,17 +684,22 @@ def nearest_scorer() -> Scorer:
 def predictor_scorer(predictor: TimeOnlyPredictor | CoverageOnlyPredictor, stride_m: float) -> Scorer:
     """Scores of a predictor that sees no images: its value at the state each candidate leads to, taken
     as the current one (coverage, frontiers) at the step of arrival, ``ceil(distance / stride_m)`` steps
-    later. The observation must carry its ``step``."""
+    later, at the candidate's position (the Pose baseline reads it). The observation must carry its ``step``."""
 
     def score(observation: dict, lookahead: dict | None) -> np.ndarray:
         candidates = torch.from_numpy(observation[keys.CANDIDATES])
         k = candidates.shape[0]
         travel = travel_steps(observation[keys.CANDIDATES], stride_m).to(torch.int64)
+        pose = observation[keys.POSE]
+        here = Pose2D(0.0, float(pose[0]), float(pose[1]), float(pose[2]))
+        arrival = torch.from_numpy(np.concatenate([here.to_world(observation[keys.CANDIDATES][:, :2]),
+                                                   np.full((k, 1), pose[2])], axis=1)).float()
         data = TensorDict({
             keys.STEP: int(observation[keys.STEP]) + travel,
             keys.COVERAGE: torch.from_numpy(observation[keys.COVERAGE]).expand(k, -1),
             keys.CANDIDATES: candidates.expand(k, -1, -1),
             keys.CANDIDATE_MASK: torch.from_numpy(observation[keys.CANDIDATE_MASK]).expand(k, -1),
+            keys.POSE: arrival,
         }, batch_size=[k])
         return predictor.predict(data).numpy()
 
@@ -689,7 +772,8 @@ def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapt
     With ``adapter``, its module adapts online on every real transition (TD(0)) and
     is the one that scores. Returns the camera and LiDAR coverage fractions after each step
     (held at their last values once exploration ends early), the areas under those curves
-    (``camera_auc``, ``lidar_auc``: fraction × seconds, trapezoids over the mission) and the
+    (``camera_auc``, ``lidar_auc``: fraction × seconds, trapezoids over the mission), the seconds to 70 %
+    LiDAR coverage (``lidar_time_to_70``, censored at the mission's duration: :func:`time_to_coverage`) and the
     env's goal-guard counts at the end (``stalls``, ``goal_switches``), and the path's ``reversals``
     and ``revisits`` (:func:`~opere_rl.metrics.path_reversals`, :func:`~opere_rl.metrics.path_revisits`).
     """
@@ -717,9 +801,17 @@ def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapt
     return {
         **coverage,
         **{f"{sensor}_auc": float(np.trapezoid(coverage[sensor], dx=env.step_dt_s)) for sensor in ("camera", "lidar")},
+        "lidar_time_to_70": time_to_coverage(coverage["lidar"], 0.7, env.step_dt_s),
         "stalls": int(info["stalls"]), "goal_switches": int(info["goal_switches"]),
         "reversals": path_reversals(path), "revisits": path_revisits(path),
     }
+
+
+def time_to_coverage(series: list[float], level: float, step_s: float) -> float:
+    """Seconds until a coverage curve ``series`` [T+1] (one value a step of ``step_s``) first reaches ``level``;
+    the mission's whole duration T · ``step_s`` where it never does (censored at the budget)."""
+    reached = np.flatnonzero(np.asarray(series) >= level)
+    return float((reached[0] if reached.size else len(series) - 1) * step_s)
 
 
 def exploration_fraction(episode: TensorDictBase) -> torch.Tensor:

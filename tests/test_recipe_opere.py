@@ -1,6 +1,7 @@
-"""recipes/opere_mc_td.py end to end on a tiny config: the results.json shape, tables and intervals
-recomputed from the saved predictions, world splits, resume at the first unfinished stage, bad
-input, torchrun (same seed → same results: tests/test_kill_resume.py)."""
+"""recipes/opere_mc_td.py end to end on a tiny config of the transfer protocol (a building never seen): the
+results.json shape, tables and intervals recomputed from the saved predictions, world splits, resume at the
+first unfinished stage, bad input, torchrun (same seed → same results: tests/test_kill_resume.py; the site
+protocol, the default: tests/test_recipe_site.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 TINY = [
-    "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false", "worlds.train=2", "kth.plans=[50052751]",
+    "protocol=transfer", "envs=[corridor,cave]", "num_seeds=2", "threads=1", "progress=false", "worlds.train=2", "kth.plans=[50052751]",
     "data.train_episodes=1", "data.validation_episodes=2", "data.test_episodes=1", "data.gamma=0.9", "env.max_steps=8",
     "online.lr=[0.0,1.0e-4]", "online.trainable=[all,head]",
     "model.hidden=16", "train.epochs=1", "train.batch_size=4", "baselines.bc_epochs=2",
@@ -28,7 +29,7 @@ METHODS = ["IS", "FQE", "DICE", "Ours", "Time-only", "Coverage-only"]
 PLANNERS = ["Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours"]
 PICKERS = [*PLANNERS, "Time-only", "Coverage-only"]
 ABLATIONS = ["w/o TD", "w/ TD", "single network", "Time-only", "Coverage-only"]
-LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "goal_switches", "stalls", "reversals", "revisits"]
+LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "lidar_time_to_70", "goal_switches", "stalls", "reversals", "revisits"]
 
 
 def run_recipe(output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -64,7 +65,8 @@ def load_stage(path: Path):
 def test_results_have_the_papers_table_shape(first_run: Path) -> None:
     results = json.loads((first_run / "results.json").read_text())
     tables = {"table1", "table2", "table3", "table4", "table1_kth", "table3_kth"}
-    assert set(results) == tables | {"claims", "tuning", "worlds", "config", "seconds", "drift", "stages"}
+    assert set(results) == tables | {"protocol", "claims", "tuning", "worlds", "config", "seconds", "drift", "stages"}
+    assert results["protocol"] == "transfer" and list(results)[0] == "protocol"
     for env in ("corridor", "cave"):  # each run's seconds per stage and per model trained
         assert all({"data", "training", "training: ours", "training: dice", "closed loop"} <= set(run["seconds"]) for run in results["stages"][env])
     for table in tables:
@@ -142,7 +144,7 @@ def test_tables_recomputed_from_the_saved_predictions(first_run: Path) -> None:
             groups.append([(pred[episode == e], truth[episode == e], base[episode == e]) for e in np.unique(episode)])
             regret = json.loads((run / "regret.json").read_text())
             regrets.append(np.mean(np.array(regret["picks"]["FQE"]) != np.array(regret["expert"])))
-            lidar = np.array(json.loads((run / "closed_loop.json").read_text())["Ours"]["lidar"])
+            lidar = np.array(json.loads((run / "closed_loop.json").read_text())["missions"][0]["Ours"]["lidar"])
             aucs.append(0.5 * np.sum((lidar[1:] + lidar[:-1]) / 2))
         for stat, values in ((results["table1"][env]["Ours"]["nrmse"], nrmses), (results["table1"][env]["Ours"]["r2"], r2s),
                              (results["table4"][env]["w/ TD"]["nrmse"], nrmses), (results["table2"][env]["FQE"]["regret"], regrets),

@@ -86,6 +86,9 @@ class ExplorationEnv(gym.Env):
             start (:meth:`~opere_rl.envs.worlds.World.random_start_pose`: in its largest navigable region).
         num_objects: objects ("artifacts") placed at random reachable free cells per episode.
         robot_radius_m: obstacles are inflated by this for planning.
+        random_start: each episode starts from a pose drawn with the episode's generator in the world's
+            largest navigable region (:meth:`~opere_rl.envs.worlds.World.random_start_pose`) instead of
+            the world's start pose.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -110,6 +113,7 @@ class ExplorationEnv(gym.Env):
         max_steps: int = 600,
         robot_radius_m: float = 0.3,
         render_mode: str | None = None,
+        random_start: bool = False,
     ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -119,6 +123,7 @@ class ExplorationEnv(gym.Env):
         self.camera_fov_rad, self.camera_range_m = float(np.deg2rad(camera_fov_deg)), camera_range_m
         self.step_dt_s, self.speed_mps = step_dt_s, speed_mps
         self.num_objects, self.max_steps, self.robot_radius_m = num_objects, max_steps, robot_radius_m
+        self.random_start = random_start
         self.reward_weights = reward_weights or RewardWeights()
         self.trajectory_options = TrajectoryOptions(
             camera_size=camera_size,
@@ -158,10 +163,13 @@ class ExplorationEnv(gym.Env):
 
     # ---- gymnasium API --------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """A new episode from the world's start pose (``options["start"]``: another Pose2D)."""
+        """A new episode from the world's start pose, or a random one (``random_start``), or ``options["start"]``
+        (a Pose2D)."""
         super().reset(seed=seed)
-        start = (options or {}).get("start", self._start)
         rng = self.np_random
+        start = (options or {}).get("start")
+        if start is None:
+            start = self.world.random_start_pose(rng, self.robot_radius_m) if self.random_start else self._start
         picks = rng.choice(len(self._reachable_xy), size=min(self.num_objects, len(self._reachable_xy)), replace=False)
         self._state = {
             "sensors": SensorState(self.trajectory_options),

@@ -1,2 +1,2 @@
 # @package _global_
-# The default: small images and short episodes so the four environments finish in about 15 minutes on 2 CPU cores.
+# The default: small images (32 px) and 50 s missions, so that a run fits a 2-core CPU (timings: README).

@@ -1,7 +1,13 @@
 # @package _global_
 # The paper's scale (Hu et al. 2023): 224 px images, 50 epochs, Adam lr 1e-4, γ = 1, N_V = 2,
-# 12 training episodes per environment (6 in each of two training worlds). Hours on a CPU; meant for a GPU.
+# 12 behaviour missions per site (protocol=transfer: 6 in each of two training worlds). Hours on a CPU; meant for a GPU.
 num_seeds: 3
+site:
+  behaviour_missions: 12
+  validation_missions: 2
+  test_missions: 3
+worlds:
+  train: 2
 env:
   camera_size: 224
   map_size: 224
