@@ -309,16 +309,16 @@ def test_bandit_ipw_and_snipw_by_hand() -> None:
             "action": action,
             "action_log_prob": behaviour[action].log(),
             "episode": torch.arange(5),
-            "next": {"reward": reward[:, None]},
+            "next": {"reward": reward[:, None]},  # no end flags: complete_episodes says the episodes are whole
         },
         batch_size=[5],
     )
     policy = TensorDictModule(lambda obs: target.expand(len(obs), 3), in_keys=["observation"], out_keys=[("target", "action_probs")])
     ratio = target[action] / behaviour[action]  # 0.4, 1, 2.5, 2.5, 0.4
-    ipw = estimate(data, policy, method="is", gamma=0.9)
+    ipw = estimate(data, policy, method="is", gamma=0.9, complete_episodes=True)
     assert ipw.value == pytest.approx(float((ratio * reward).mean()))
     assert ipw.stderr == pytest.approx(float((ratio * reward).std() / np.sqrt(5)))
-    snipw = estimate(data, policy, method="wis", gamma=0.9)
+    snipw = estimate(data, policy, method="wis", gamma=0.9, complete_episodes=True)
     assert snipw.value == pytest.approx(float((ratio * reward).sum() / ratio.sum()))
     assert "target" not in data.keys()  # the policy ran on a copy
 
@@ -357,6 +357,7 @@ def test_truncated_steps_bootstrap_and_terminated_steps_stop() -> None:
                     "observation": torch.zeros(3, dtype=torch.int64),
                     "reward": torch.ones(3, 1),
                     "terminated": torch.full((3, 1), terminated),
+                    "truncated": torch.full((3, 1), not terminated),
                 },
             },
             batch_size=[3],

@@ -19,7 +19,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import GymEnv, SerialEnv
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
-from opere_rl.ope import METHODS, estimate
+from opere_rl.errors import OpereError
+from opere_rl.ope import METHODS, OPEKeys, estimate
 from opere_rl.ope.collected import contiguous_episodes
 
 GAMMA = 0.95
@@ -64,7 +65,8 @@ def collected() -> TensorDict:
 
 
 def reference(flat: TensorDict) -> TensorDict:
-    """The complete episodes of ``flat`` (traj ids in order of first appearance), contiguous, in the key contract."""
+    """The complete episodes of ``flat`` (traj ids in order of first appearance), contiguous, in the key contract
+    (``row``: each step's index in ``flat``)."""
     traj = flat["collector", "traj_ids"].tolist()
     done = flat["next", "done"].reshape(-1).tolist()
     order: list[int] = []
@@ -86,6 +88,7 @@ def reference(flat: TensorDict) -> TensorDict:
             "action": picked["action"].argmax(-1),
             "action_log_prob": picked["action_log_prob"],
             "episode": torch.tensor(episode),
+            "row": torch.tensor(rows),
             "target": {"action_probs": probs[state]},
             "next": {
                 "observation": next_state,
@@ -168,3 +171,51 @@ def test_wrapped_replay_buffer_is_read_in_time_order(collected):
     assert torch.equal(steps["collector", "traj_ids"], ref_steps["collector", "traj_ids"])
     assert torch.equal(steps["observation"], ref_steps["observation"])
     assert run(buffer, actor(target_logits()), "wpdis").value == pytest.approx(run(expected, actor(target_logits()), "wpdis").value)
+
+
+@pytest.mark.parametrize("method", ["is", "wis", "pdis", "dr", "fqe"])
+def test_traj_ids_named_as_the_episode_key_drop_running_episodes(collected, method):
+    """``("collector", "traj_ids")`` named explicitly as the episode key: the [4, T] batch and its flat view as
+    collected give what the complete episodes laid out contiguously give, to 1e-9."""
+    keys = OPEKeys(episode=("collector", "traj_ids"))
+    flat = collected.reshape(-1)
+    ref = reference(flat)
+    assert ref.shape[0] < flat.shape[0]  # the collector stopped with episodes running
+    # the same complete steps as the collector wrote them (one-hot, the same policy), contiguous, with an episode id
+    contiguous = flat[ref["row"]].set("episode", ref["episode"]).exclude(("collector", "traj_ids"))
+    want = run(contiguous, actor(target_logits()), method)
+    assert want.n_episodes == len(ref["episode"].unique())
+    for data in (collected, flat):
+        with pytest.warns(UserWarning, match=rf"left out \d+ episodes? \({flat.shape[0] - ref.shape[0]} steps?\) still running"):
+            got = estimate(data, actor(target_logits()), method=method, gamma=GAMMA, tabular=True, n_bootstrap=50, seed=3, keys=keys)
+        assert got.n_episodes == want.n_episodes
+        for field in ("value", "stderr", "ci_low", "ci_high"):
+            assert getattr(got, field) == pytest.approx(getattr(want, field), rel=0, abs=1e-9), field
+
+
+def test_complete_episodes_keeps_unended_episodes(collected):
+    """With ``complete_episodes=True`` the running episodes count as whole: the same as the reference built with
+    them; without it, flagless data holds no complete episode and is refused naming the opt-out."""
+    flat = collected.reshape(-1)
+    traj = flat["collector", "traj_ids"]
+    kept = flat.exclude(("next", "done"), ("next", "terminated"), ("next", "truncated"))
+    kept.set("episode", traj)
+    with pytest.raises(OpereError, match="no complete episode.*complete_episodes=True"):
+        run(kept, actor(target_logits()), "wis")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing is left out, so nothing is warned about
+        steps, lengths = contiguous_episodes(kept, episode_key="episode", complete_episodes=True)
+    assert int(lengths.sum()) == flat.shape[0] and len(lengths) == len(traj.unique())
+    # the whole-data WIS by hand: episodes as they are, each weighted by its product of ratios
+    probs = target_logits().softmax(-1).to(torch.float64)
+    state, action = flat["observation"].argmax(-1), flat["action"].argmax(-1)
+    log_ratio = probs[state, action].log() - flat["action_log_prob"].to(torch.float64)
+    reward = flat["next", "reward"].reshape(-1).to(torch.float64)
+    weights, returns = [], []
+    for t in traj.unique().tolist():
+        rows = (traj == t).nonzero().squeeze(-1)
+        weights.append(float(log_ratio[rows].sum().exp()))
+        returns.append(float((GAMMA ** torch.arange(len(rows), dtype=torch.float64) * reward[rows]).sum()))
+    wis = sum(w * g for w, g in zip(weights, returns)) / sum(weights)
+    got = estimate(kept, actor(target_logits()), method="wis", gamma=GAMMA, n_bootstrap=2, complete_episodes=True)
+    assert got.value == pytest.approx(wis, rel=1e-6)  # the policy's float32 probabilities against float64 ones

@@ -69,17 +69,23 @@ def contiguous_episodes(
     episode_key: NestedKey,
     next_key: NestedKey = NEXT,
     end_flags: tuple[NestedKey, ...] = END_FLAGS,
+    complete_episodes: bool = False,
 ) -> tuple[TensorDictBase, torch.Tensor]:
     """Steps regrouped so each episode's steps are contiguous and in time order, and the episode lengths [E].
 
     Episodes are found by ``episode_key`` where the data has it (the key
     contract: taken as they are), else by ``("collector", "traj_ids")`` or, with
     neither, by environment (batch row); within each, a step whose
-    ``(next_key, flag)`` is set, for any of ``end_flags`` (done, terminated, truncated), ends an episode.
-    Episodes still running where the data ends (no end flag at their last
-    step), and the oldest episode of a wrapped replay buffer (unless
-    ``is_init`` marks its first step) are left out, with a warning giving how
-    many steps. Episodes keep the order of their first steps in the data.
+    ``(next_key, flag)`` is set, for any of ``end_flags`` (done, terminated, truncated), ends an episode
+    (episodes named by ``episode_key`` are not split at end flags).
+    Whichever key names the episodes, an episode with no end flag at its last
+    step (still running where the data ends; every episode, where the data
+    holds none of the flags) and the oldest episode of a wrapped replay buffer
+    (unless ``is_init`` marks its first step) are left out, with a warning
+    giving how many steps. ``complete_episodes=True`` says every episode in the
+    data is complete, ended or not (e.g. cut at a time limit without a
+    truncated flag): none is left out for a missing end flag. Episodes keep the
+    order of their first steps in the data.
     """
     data, wrapped = time_ordered(data)
     keys = data.keys(include_nested=True)
@@ -101,9 +107,8 @@ def contiguous_episodes(
     episode = starts.cumsum(0) - 1
     lengths = torch.bincount(episode, minlength=int(episode[-1]) + 1 if n else 0)
     keep = torch.ones(len(lengths), dtype=torch.bool)
-    if not given and ended is not None:
-        last = lengths.cumsum(0) - 1
-        keep &= ended[last]
+    if not complete_episodes:
+        keep = ended[lengths.cumsum(0) - 1] if ended is not None else torch.zeros_like(keep)
     if wrapped:
         oldest = episode[(order == 0).nonzero()[0, 0]]
         init = data.get(IS_INIT, default=None)
@@ -120,7 +125,10 @@ def contiguous_episodes(
         data = data[keep[episode]]
         lengths = lengths[keep]
     if not len(lengths):
-        raise OpereError("the data holds no complete episode (none ends with a done, terminated or truncated flag)")
+        raise OpereError(
+            "the data holds no complete episode (none ends with a done, terminated or truncated flag at its last step); "
+            "pass complete_episodes=True if its episodes are complete"
+        )
     return data, lengths
 
 

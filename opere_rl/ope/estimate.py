@@ -77,6 +77,7 @@ def estimate(
     q_function: QFunction | None = None,
     neural: NeuralTraining | None = None,
     keys: OPEKeys = OPEKeys(),
+    complete_episodes: bool = False,
 ) -> OPEResult:
     """Estimate E_π[Σ_t γ^t r_t] of ``target_policy`` from the logged episodes in ``data``.
 
@@ -84,9 +85,12 @@ def estimate(
         data: logged steps: flat [N] in the key contract (an episode id per
             step), TorchRL collector output as collected (any batch shape,
             episodes by ``("collector", "traj_ids")``, ended by the done,
-            terminated or truncated flag under ``keys.next``; episodes still running are left
-            out with a warning), or a replay buffer holding either (read in
+            terminated or truncated flag under ``keys.next``), or a replay buffer holding either (read in
             time order; see :func:`opere_rl.ope.collected.contiguous_episodes`).
+            Whichever key names the episodes (``keys.episode``, e.g.
+            ``("collector", "traj_ids")``, or the collector's), an episode with
+            no end flag at its last step is still running and is left out with
+            a warning, unless ``complete_episodes``.
             Reads ``keys.reward`` (under ``keys.next``, float [N, 1]) and, by method, ``keys.action``
             (indices [N] or one-hot [N, K]), ``keys.action_log_prob`` (the
             behaviour log-probability [N], ``"sample_log_prob"`` where absent;
@@ -122,6 +126,9 @@ def estimate(
             ``batch_size``, ``lr``, ...); they read ``keys.observation`` (int64 indices,
             one-hot encoded, or float features), ``keys.terminated`` and ``keys.next``.
         keys: the keys to read.
+        complete_episodes: every episode in ``data`` is complete, whether or not
+            an end flag marks its last step (data cut at a time limit without a
+            truncated flag, or with no end flags at all): none is left out.
 
     The Q model of ``dr``/``wdr``/non-tabular ``fqe`` (given or trained), the
     neural DICE correction and the behaviour propensities are held fixed across
@@ -138,14 +145,17 @@ def estimate(
         >>> n = 2000  # one-step episodes of a 2-armed bandit (means 0 and 1), uniform behaviour
         >>> action = torch.randint(0, 2, (n,), generator=g)
         >>> data = TensorDict({"action": action, "action_log_prob": torch.full((n,), math.log(0.5)),
-        ...     "episode": torch.arange(n), "next": {"reward": action.float().unsqueeze(-1)}}, [n])
+        ...     "episode": torch.arange(n),
+        ...     "next": {"reward": action.float().unsqueeze(-1), "done": torch.ones(n, 1, dtype=torch.bool)}}, [n])
         >>> target = lambda td: td.set(("target", "action_probs"), torch.tensor([[0.2, 0.8]]).expand(td.shape[0], 2))
         >>> result = estimate(data, target, method="wis", gamma=1.0)
         >>> round(result.value, 1), result.ci_low < 0.8 < result.ci_high, result.n_episodes
         (0.8, True, 2000)
     """
     _check_arguments(method, gamma, tabular, n_bootstrap, confidence, neural)
-    data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next, end_flags=keys.end_flags)
+    data, lengths = contiguous_episodes(
+        data, episode_key=keys.episode, next_key=keys.next, end_flags=keys.end_flags, complete_episodes=complete_episodes
+    )
     estimator, terms = _estimator(method, data, target_policy, lengths, gamma, tabular, q_function, keys, neural, seed)
     n_episodes = len(lengths)
     value = float(estimator(torch.ones(1, n_episodes, dtype=torch.float64))[0])
