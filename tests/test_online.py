@@ -379,3 +379,48 @@ def test_predict_episode_is_reset_then_step_by_step_and_calls_back_before_each_s
     assert values.shape == (5,) and members.shape == (5, 2)
     assert [t for t, _ in seen] == list(range(5))
     torch.testing.assert_close(torch.stack([v for _, v in seen]), values)  # θ' as step t then predicts with it
+
+
+class RecordedTargets:
+    """Wraps a TD(λ) loss: records the observations [T, S] and per-member λ-returns [T, E, 1] of each window it is given."""
+
+    def __init__(self, loss):
+        self.loss, self.windows = loss, []
+
+    def __call__(self, window: TensorDict) -> TensorDict:
+        self.windows.append((window["observation"].clone(), self.loss.targets(window)))
+        return self.loss(window)
+
+
+@pytest.mark.parametrize("glitch", ["nan_next_state", "nan_reward"])
+def test_td_lambda_window_restarts_after_a_skipped_step(glitch: str) -> None:
+    """A 6-step chain, window 3, λ = 0.5, γ = 0.9; step 2 is skipped (a NaN next state: the guard does not learn from
+    it; a NaN reward: its loss is not finite). Steps 3 and 4 then update on windows [3] and [3, 4] only, never on a
+    window joining steps 1 and 3; the λ-returns of [3, 4] equal the hand recursion on the member values read from θ'
+    just before step 4: G_4 = r_4 + γ V(s'_4), G_3 = r_3 + γ ((1 − λ) V(s'_3) + λ G_4)."""
+    gamma, lmbda, length = 0.9, 0.5, 6
+    offline = tabular(length)
+    with torch.no_grad():
+        for e, member in enumerate(offline.members):
+            member.weight.copy_(torch.linspace(0.1, 0.6, length) * (e + 1))  # V_e(state i) = (e + 1) · w_i
+    adapter = OnlineTDAdapter(offline, lr=0.01, gamma=gamma, window=3, lmbda=lmbda)
+    adapter.window_loss = recorder = RecordedTargets(adapter.window_loss)
+    steps = chain(length)
+    for i, step in enumerate(steps):
+        step["next", "reward"] = torch.tensor([0.3 * i])
+    if glitch == "nan_next_state":
+        steps[2]["next", "observation"] = torch.full((length,), float("nan"))
+    else:
+        steps[2]["next", "reward"] = torch.tensor([float("nan")])
+    for step in steps[:4]:
+        adapter.step(step)
+    next_states = torch.stack([steps[3]["next", "observation"], steps[4]["next", "observation"]])
+    v3, v4 = adapter.module.member_values(TensorDict(observation=next_states, batch_size=[2])).detach()  # [E, 1] each
+    adapter.step(steps[4])
+    assert adapter.skipped == 1
+    observations = [obs.argmax(-1).tolist() for obs, _ in recorder.windows]
+    expected = {"nan_next_state": [[0], [0, 1], [3], [3, 4]], "nan_reward": [[0], [0, 1], [0, 1, 2], [3], [3, 4]]}[glitch]
+    assert observations == expected
+    g4 = 0.3 * 4 + gamma * v4
+    g3 = 0.3 * 3 + gamma * ((1 - lmbda) * v3 + lmbda * g4)
+    torch.testing.assert_close(recorder.windows[-1][1], torch.stack([g3, g4]), rtol=1e-6, atol=1e-6)

@@ -103,6 +103,15 @@ class OnlineTDAdapter:
             episode ends, bootstrapped at the newest step), so a reward reaches
             the values of the states before it without waiting for TD(0) to
             carry it back step by step. 1 (default): TD(0) on the new transition.
+            A window holds only consecutive steps, each learnt from: a step
+            the guard skips (non-finite s, s' or loss, or values outside the
+            band under the offline weights too) empties it, and the next
+            window starts at the step after. The λ-return chains r_t, V(s'_t)
+            and G^λ_{t+1} on the premise that s'_t is the state of the next
+            step in the window; dropping the skipped step alone would join the
+            steps on either side (its reward lost, s'_{t-1} taken to lead to
+            s_{t+1}), and keeping it would put the very values or inputs the
+            guard refused into every target before it.
         lmbda: λ of the windowed update (needs ``window`` > 1; 0 there is TD(0)
             on every transition of the window).
         threads: torch intra-op threads for :meth:`step` (the caller's setting
@@ -291,7 +300,8 @@ class OnlineTDAdapter:
         # the loss's regression on one transition: mean over members (any batch reduction of one step is itself)
         return distance_loss(members[:1], targets, self.loss.loss_function).mean()
 
-    def _update(self, transition: TensorDictBase, members: torch.Tensor | None = None) -> None:
+    def _update(self, transition: TensorDictBase, members: torch.Tensor | None = None) -> bool:
+        """One optimiser step on the transition (or the window); False where skipped (non-finite loss or gradient)."""
         self._zero_grads()
         if self.fused:
             if members is None:
@@ -313,9 +323,10 @@ class OnlineTDAdapter:
                 norm = torch.nn.utils.clip_grad_norm_(self._optimised(), self.max_grad_norm)
             if torch.isfinite(norm):
                 self.optimizer.step()
-                return
+                return True
         self._zero_grads()
         self.skipped += 1
+        return False
 
     def _optimised(self) -> list[torch.nn.Parameter]:
         """The tensors Adam updates: the flat parameter, or every parameter."""
@@ -348,6 +359,7 @@ class OnlineTDAdapter:
         finite_s, finite_next = self._finite_inputs(transition)
         if not finite_s:
             self.skipped += self.updates_per_step
+            self._recent.clear()
             self.last_members = self._last_good_members
             return self._fallback_prediction()
         if not self.fused or self.updates_per_step < 1 or not finite_next:
@@ -355,10 +367,14 @@ class OnlineTDAdapter:
             self.last_members = members.detach().reshape(-1)
             if good and finite_next:
                 self._recent.append(transition)
-                for _ in range(self.updates_per_step):
-                    self._update(transition)
+                for done in range(self.updates_per_step):
+                    if not self._update(transition):  # the weights did not change: the rest would repeat it
+                        self.skipped += self.updates_per_step - 1 - done
+                        self._recent.clear()
+                        break
             else:
                 self.skipped += self.updates_per_step
+                self._recent.clear()
             return self._served(prediction, good)
         # θ' before the update: the prediction, and V(s') for the target
         (members, prediction), good = self._guarded(lambda: self._pair_values(transition), checked=0)
