@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from opere_rl.errors import OpereError
-from opere_rl.ope import OPEResult, estimate
+from opere_rl.ope import OPEResult, estimate, tabular
 from opere_rl.data.episodes import discounted_returns, episode_lengths, episode_mask, pad_episodes
 from opere_rl.ope.importance import cumulative_ratios, pdis_returns, wpdis
 
@@ -247,7 +247,7 @@ def test_tabular_estimators_are_exact_at_large_data(name: str) -> None:
         result, exact = run(name, method, 20000, seed=5, tabular=True, n_bootstrap=10)
         assert abs(result.value - exact) < 0.03 * abs(exact), (method, result, exact)
         values[method] = result.value
-    # on the empirical MDP with full coverage the three solve the same equations
+    # every pair π reaches is logged: at α_Q = 0 DICE's ζ d^D is the flow solution d^π, and its value FQE's
     assert values["dualdice"] == pytest.approx(values["fqe"], rel=1e-9)
     assert values["bestdice"] == pytest.approx(values["fqe"], rel=1e-9)
 
@@ -276,11 +276,167 @@ def test_dice_variants_differ_on_pairs_the_data_never_visit() -> None:
         },
         batch_size=[4],
     )
-    policy = lambda td: td.set(("target", "action_probs"), torch.tensor([0.2, 0.3, 0.5]).expand(len(td), 3))  # noqa: E731
+    probs = torch.tensor([0.2, 0.3, 0.5], dtype=torch.float64)
+    policy = lambda td: td.set(("target", "action_probs"), probs.expand(len(td), 3))  # noqa: E731
     values = {m: estimate(data, policy, method=m, gamma=1.0, tabular=True).value for m in ("fqe", "dualdice", "bestdice")}
     seen = 0.2 * 2.0 + 0.3 * 3.0  # arm 2 is never logged: FQE and DualDICE count its reward as 0
     assert values["fqe"] == pytest.approx(seen) and values["dualdice"] == pytest.approx(seen)
-    assert values["bestdice"] == pytest.approx(seen / 0.5)  # BestDICE renormalises over the logged arms
+    # BestDICE's normalisation E_D[ζ] = 1 cannot meet the flow equations D ζ = π on arms 0, 1 (mass 0.5): the α_Q → 0
+    # limit minimises Σ (π_a − d_a ζ_a)² / d_a under Σ d_a ζ_a = 1, so d ζ = π + 0.5 d = (0.45, 0.55), d = (0.5, 0.5)
+    assert values["bestdice"] == pytest.approx(0.45 * 2.0 + 0.55 * 3.0, rel=1e-12)
+
+
+def chain_data(n_episodes: int) -> tuple[TensorDict, MDP, np.ndarray]:
+    """Chain-MDP episodes (seed 11) under the behaviour policy, the MDP and the target policy."""
+    mdp, (behaviour, target) = MDPS["chain"], POLICIES["chain"]
+    return sample_episodes(mdp, behaviour, n_episodes, 11), mdp, target
+
+
+def empirical(data: TensorDict, mdp: MDP, target: np.ndarray) -> tuple[tabular.EmpiricalMDP, torch.Tensor]:
+    """The empirical MDP of ``data`` over the time-augmented states, and π over them [S', K]."""
+    n_states = (mdp.horizon + 1) * mdp.n_states
+    first = torch.as_tensor(data["step"] == 0)
+    model = tabular.empirical_mdp(
+        data["observation"], data["action"], data["next", "reward"].reshape(-1).double(), data["next", "observation"],
+        data["next", "terminated"].reshape(-1), first, torch.ones(1, data.shape[0], dtype=torch.float64),
+        n_states=n_states, n_actions=2,
+    )
+    policy = torch.as_tensor(target, dtype=torch.float64)[torch.arange(n_states) % mdp.n_states]
+    return model, policy
+
+
+def fqe_value(model: tabular.EmpiricalMDP, policy: torch.Tensor, gamma: float) -> float:
+    return float(tabular.initial_value(model, tabular.tabular_fqe(model, policy, gamma), policy))
+
+
+BESTDICE = {"alpha_zeta": 1.0, "alpha_r": 1.0, "alpha_lambda": 1.0}  # ζ unconstrained
+DUALDICE = {"alpha_zeta": 1.0, "alpha_r": 0.0, "alpha_lambda": 0.0}
+
+
+def test_tabular_dice_saddle_point_is_the_flow_solution_where_the_data_cover_the_target() -> None:
+    data, mdp, target = chain_data(400)
+    model, policy = empirical(data, mdp, target)
+    occupancy = tabular.discounted_occupancy(model, policy, mdp.gamma)
+    assert (occupancy[model.counts == 0] == 0).all()  # coverage: π reaches no pair the data never try
+    flow = float((occupancy * model.reward).sum())
+    assert flow == pytest.approx(fqe_value(model, policy, mdp.gamma), rel=1e-12)
+    d = model.counts / model.counts.sum()
+    for settings in (BESTDICE, DUALDICE):
+        solution = tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=0.0, **settings)
+        torch.testing.assert_close(d * solution.zeta, occupancy, rtol=0, atol=1e-12)  # ζ d^D = d^π
+        assert float(solution.value) == pytest.approx(flow, rel=1e-10)
+
+
+def saddle_by_minimisation(data: TensorDict, mdp: MDP, target: np.ndarray, alpha_q: float, settings: dict[str, float]) -> float:
+    """DICE's value (ζ unconstrained, α_ζ > 0) by a second path: the Lagrangian as averages over the logged steps, ζ
+    maximised in closed form per visited pair, then min over ν (0 on pairs never logged) and λ by L-BFGS in float64."""
+    gamma, alpha_zeta, alpha_r, alpha_lambda = mdp.gamma, settings["alpha_zeta"], settings["alpha_r"], settings["alpha_lambda"]
+    obs, action, next_obs = data["observation"], data["action"], data["next", "observation"]
+    reward = data["next", "reward"].reshape(-1).double()
+    cont = gamma * (~data["next", "terminated"].reshape(-1)).double()  # γ' per step
+    pairs, pair = torch.unique(obs * 2 + action, return_inverse=True)  # visited pairs, each step's pair
+    lookup = {int(p): i for i, p in enumerate(pairs)}
+    pi = torch.as_tensor(target, dtype=torch.float64)
+
+    def pair_index(states: torch.Tensor) -> torch.Tensor:  # [M, 2]: each action's visited-pair index, -1 if never logged
+        return torch.tensor([[lookup.get(int(s) * 2 + a, -1) for a in range(2)] for s in states])
+
+    first = data["step"] == 0
+    next_index, first_index = pair_index(next_obs), pair_index(obs[first])
+    params = torch.zeros(len(pairs) + 1, dtype=torch.float64, requires_grad=True)  # ν on the visited pairs, then λ
+    counts = torch.bincount(pair, minlength=len(pairs)).double()
+
+    def nu_at(index: torch.Tensor) -> torch.Tensor:
+        return torch.where(index >= 0, params[:-1][index.clamp(min=0)], 0.0)
+
+    def lagrangian_and_zeta() -> tuple[torch.Tensor, torch.Tensor]:
+        nu, lam = params[:-1], params[-1]
+        start = (pi[obs[first] % mdp.n_states] * nu_at(first_index)).sum(-1).mean()
+        next_value = (pi[next_obs % mdp.n_states] * nu_at(next_index)).sum(-1)
+        residual = alpha_r * reward + cont * next_value - nu[pair] - alpha_lambda * lam * (1 - cont)
+        zeta = torch.zeros(len(pairs), dtype=torch.float64).index_add(0, pair, residual) / counts / alpha_zeta
+        z = zeta[pair]
+        regularisers = alpha_q * (nu[pair] ** 2).mean() / 2 - alpha_zeta * (z**2).mean() / 2
+        value = start + alpha_lambda * lam + (z * residual).mean() + regularisers
+        return value, zeta
+
+    optimiser = torch.optim.LBFGS(
+        [params], lr=1.0, max_iter=5000, tolerance_grad=1e-13, tolerance_change=1e-15, line_search_fn="strong_wolfe"
+    )
+
+    def closure() -> torch.Tensor:
+        optimiser.zero_grad()
+        value, _ = lagrangian_and_zeta()
+        value.backward()
+        return value
+
+    for _ in range(5):
+        optimiser.step(closure)
+    with torch.no_grad():
+        _, zeta = lagrangian_and_zeta()
+        assert params.grad.abs().max() < 1e-7  # converged: stationary in ν and λ
+        return float((zeta[pair] * reward).mean())
+
+
+@pytest.mark.parametrize("settings", [BESTDICE, DUALDICE], ids=["bestdice", "dualdice"])
+def test_tabular_dice_with_alpha_q_matches_a_second_path_and_departs_from_the_flow_solution(settings: dict[str, float]) -> None:
+    data, mdp, target = chain_data(60)
+    model, policy = empirical(data, mdp, target)
+    solution = tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=1.0, **settings)
+    second = saddle_by_minimisation(data, mdp, target, 1.0, settings)
+    assert float(solution.value) == pytest.approx(second, rel=1e-7)
+    flow = fqe_value(model, policy, mdp.gamma)
+    assert abs(float(solution.value) - flow) > 0.05 * abs(flow)  # the ν regulariser biases the estimate
+
+
+def test_primal_regularised_tabular_dice_is_fqe_plus_alpha_q_times_the_mean_squared_q() -> None:
+    # α_ζ = 0, α_λ = 0, α_R = 1: the ζ rows give ν = Q^π, the ν rows D ζ = (I − γP̂πᵀ)⁻¹ (μ + α_Q D Q), so
+    # E_D[ζ r̂] = (μ + α_Q D Q)ᵀ Q = V_FQE + α_Q E_D[Q²], with Q from tabular FQE (0 on pairs never tried)
+    data, mdp, target = chain_data(15)
+    model, policy = empirical(data, mdp, target)
+    q = tabular.tabular_fqe(model, policy, mdp.gamma)
+    d = model.counts / model.counts.sum()
+    for alpha_q in (0.5, 2.0):
+        primal = {"alpha_zeta": 0.0, "alpha_r": 1.0, "alpha_lambda": 0.0}
+        solution = tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=alpha_q, **primal)
+        expected = fqe_value(model, policy, mdp.gamma) + alpha_q * float((d * q**2).sum())
+        assert float(solution.value) == pytest.approx(expected, rel=1e-10)
+    with pytest.raises(ValueError, match="alpha_zeta"):
+        tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=1.0, alpha_zeta=-1.0, alpha_r=1.0, alpha_lambda=1.0)
+
+
+def normalised_flow_least_squares(model: tabular.EmpiricalMDP, policy: torch.Tensor, gamma: float) -> float:
+    """r̂ᵀy for y = argmin Σ_visited (μ − (I − γP̂πᵀ) y)² / d under nᵀy = 1 (y on the visited pairs), by SVD:
+    y = y₀ + N z with N a basis of nᵀ's null space, z by least squares."""
+    from scipy.linalg import null_space
+
+    counts, reward = model.counts[0].reshape(-1).numpy(), model.reward[0].reshape(-1).numpy()
+    seen = np.flatnonzero(counts)
+    d = counts[seen] / counts.sum()
+    p_pi = tabular.policy_transition(model.transition, policy)[0].numpy()[np.ix_(seen, seen)]
+    mu = (model.initial[0, :, None] * policy).reshape(-1).numpy()[seen]
+    n = 1.0 - gamma * model.transition[0].sum(-1).reshape(-1).numpy()[seen]
+    a = np.eye(len(seen)) - gamma * p_pi.T
+    y0, basis = n / (n @ n), null_space(n[None])
+    scale = 1.0 / np.sqrt(d)[:, None]
+    z = np.linalg.lstsq(scale * (a @ basis), scale[:, 0] * (mu - a @ y0), rcond=None)[0]
+    return float(reward[seen] @ (y0 + basis @ z))
+
+
+def test_tabular_bestdice_without_coverage_is_the_normalised_flow_fit_and_the_alpha_q_limit() -> None:
+    data, mdp, target = chain_data(10)
+    model, policy = empirical(data, mdp, target)
+    occupancy = tabular.discounted_occupancy(model, policy, mdp.gamma)
+    assert occupancy[model.counts == 0].sum() > 0.1  # π reaches pairs never logged
+    fqe = fqe_value(model, policy, mdp.gamma)
+    dualdice = tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=0.0, **DUALDICE)
+    assert float(dualdice.value) == pytest.approx(fqe, rel=1e-10)  # restricted flow equations: FQE, Q = 0 where unlogged
+    bestdice = float(tabular.dice_saddle_point(model, policy, mdp.gamma, alpha_q=0.0, **BESTDICE).value)
+    assert bestdice == pytest.approx(normalised_flow_least_squares(model, policy, mdp.gamma), rel=1e-9)
+    assert abs(bestdice - fqe) > 0.05 * abs(fqe)
+    # the saddle points found by L-BFGS approach it linearly as α_Q → 0⁺ (5.3e-4 at α_Q = 1e-2, 5.7e-5 at 1e-3)
+    errors = [abs(saddle_by_minimisation(data, mdp, target, alpha_q, BESTDICE) - bestdice) for alpha_q in (1e-2, 1e-3)]
+    assert errors[1] < 0.15 * errors[0] and errors[1] < 1e-3 * abs(bestdice)
 
 
 @pytest.mark.parametrize("name", list(MDPS))

@@ -7,11 +7,14 @@ analytic (sample std / sqrt(n) over episodes) for the mean-type estimators
 bootstrap std for the others; the
 interval is the percentile bootstrap over episodes for every method.
 
-The tabular DICE estimators find the correction w(s, a) = d̄^π(s, a) / d^D(s, a)
-and the per-step normalised value ρ = E_D[w r]; the expected discounted return
-is V = L^π ρ, with L^π the expected discounted episode length under π
-(1 / (1 − γ) when episodes never terminate); see
-:func:`opere_rl.ope.tabular.dice_value`.
+The tabular DICE estimators solve the regularised DICE Lagrangian over the
+empirical MDP with the settings of :data:`~opere_rl.objectives.DICE_VARIANTS`
+(ζ unconstrained: BestDICE's ζ ≥ 0 is not imposed) and report E_D[ζ r];
+see :func:`opere_rl.ope.tabular.dice_saddle_point`. At those settings
+(α_Q = 0) DualDICE equals tabular FQE; BestDICE equals it where the data visit
+every pair the target policy reaches, and differs where they do not (its
+normalisation E_D[ζ (1 − γ')] = 1 moves the unvisited pairs' mass onto the
+visited ones).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from opere_rl.errors import OpereError
+from opere_rl.objectives import DICE_VARIANTS
 from opere_rl.ope import importance, tabular as tab
 from opere_rl.ope.bootstrap import bootstrap_estimates, bootstrap_weights, percentile_interval, standard_error
 from opere_rl.ope.collected import contiguous_episodes
@@ -107,7 +111,8 @@ def estimate(
             ``tabular=True``; else the direct method, the mean over episodes of
             Σ_a π(a|s_0) Q(s_0, a) of a given ``q_function``, or of an MLP trained
             with :class:`~opere_rl.objectives.FQELoss` when ``neural`` is given),
-            ``dualdice``, ``bestdice`` (exact with ``tabular=True``; else an MLP
+            ``dualdice``, ``bestdice`` (with ``tabular=True`` the exact saddle point of their Lagrangian,
+            ζ unconstrained, on the empirical MDP; else an MLP
             correction trained with :class:`~opere_rl.objectives.DICELoss`, which
             needs ``neural``).
         gamma: discount factor in [0, 1].
@@ -307,6 +312,7 @@ def _table(
     next_probs = target_action_probs(target_policy, next_data, keys.action_probs)
     policy = probs.new_zeros(len(seen), probs.shape[-1])
     policy[compact] = torch.cat([probs, next_probs])
+    policy = policy / policy.sum(-1, keepdim=True).clamp(min=torch.finfo(policy.dtype).tiny)  # float32 rows sum to 1 ± 1e-7
     return _Table(
         state=compact[: len(state)],
         action=_actions(data, probs.shape[-1], keys),
@@ -347,18 +353,17 @@ def _tabular_q(table: _Table, gamma: float) -> torch.Tensor:
     return tab.tabular_fqe(mdp, table.policy, gamma)[0]
 
 
-def _tabular_dice_value(table: _Table, gamma: float, self_normalised: bool, weights: torch.Tensor) -> torch.Tensor:
-    """[B]: tabular DICE's value (see :func:`opere_rl.ope.tabular.dice_value`) under episode weights [B, E]."""
-    mdp = _empirical_mdp(table, weights)
-    occupancy = tab.discounted_occupancy(mdp, table.policy, gamma)
-    return tab.dice_value(mdp, occupancy, self_normalised=self_normalised)
+def _tabular_dice_value(table: _Table, gamma: float, variant: str, weights: torch.Tensor) -> torch.Tensor:
+    """[B]: the tabular saddle point of DICE ``variant``'s Lagrangian (ζ unconstrained) under episode weights [B, E]."""
+    settings = {k: float(v) for k, v in DICE_VARIANTS[variant].items() if k != "positive_zeta"}
+    return tab.dice_saddle_point(_empirical_mdp(table, weights), table.policy, gamma, **settings).value
 
 
 def _tabular_estimator(method: str, table: _Table, gamma: float) -> Estimator:
     """The tabular method's estimator on episode weights."""
     if method == "fqe":
         return lambda weights: _tabular_fqe_value(table, gamma, weights)
-    return lambda weights: _tabular_dice_value(table, gamma, method == "bestdice", weights)
+    return lambda weights: _tabular_dice_value(table, gamma, method, weights)
 
 
 def _model_values(

@@ -1,4 +1,4 @@
-"""Exact tabular estimators on the empirical MDP: FQE and DICE.
+"""Exact tabular estimators on the empirical MDP: FQE, the flow-equation occupancy and DICE's Lagrangian.
 
 The empirical MDP of logged transitions (s, a, r, s', terminated) over S
 states and K actions: visit counts n(s, a), mean rewards r̂(s, a),
@@ -90,8 +90,9 @@ def tabular_fqe(mdp: EmpiricalMDP, policy: torch.Tensor, gamma: float) -> torch.
 def discounted_occupancy(mdp: EmpiricalMDP, policy: torch.Tensor, gamma: float) -> torch.Tensor:
     """[B, S, K]: d^π(s, a) = Σ_t γ^t Pr_π(s_t = s, a_t = a) on the empirical MDP from μ̂₀.
 
-    The solution of the flow equations d = μ̂₀π + γ (P̂π)ᵀ d, the saddle point
-    of the DICE regularised Lagrangian in the tabular case (Yang et al. 2020).
+    The solution of the flow equations d = μ̂₀π + γ (P̂π)ᵀ d: a model-based
+    answer, the dual of :func:`tabular_fqe`'s system (its value Σ d^π r̂ is
+    FQE's). :func:`dice_saddle_point` solves DICE's own Lagrangian.
     """
     batch, n_states, n_actions = mdp.reward.shape
     system = _identity_minus(gamma * policy_transition(mdp.transition, policy)).transpose(-1, -2)
@@ -99,35 +100,109 @@ def discounted_occupancy(mdp: EmpiricalMDP, policy: torch.Tensor, gamma: float) 
     return _solve(system, start).reshape(batch, n_states, n_actions)
 
 
-def dice_correction(mdp: EmpiricalMDP, occupancy: torch.Tensor) -> torch.Tensor:
-    """[B, S, K]: w(s, a) = d̄^π(s, a) / d^D(s, a), the distribution correction DICE estimates.
+class DICESaddlePoint(NamedTuple):
+    """The tabular DICE solution: the correction ζ [B, S, K] (0 on pairs the data never visit) and the value E_D[ζ r̂] [B]."""
 
-    d̄^π = d^π / Σ d^π is the normalised discounted occupancy (the (1 − γ)-normalised
-    one when episodes never terminate) and d^D the data's per-step distribution;
-    w is 0 where the data never visit (s, a).
+    zeta: torch.Tensor
+    value: torch.Tensor
+
+
+def dice_saddle_point(
+    mdp: EmpiricalMDP,
+    policy: torch.Tensor,
+    gamma: float,
+    *,
+    alpha_q: float,
+    alpha_zeta: float,
+    alpha_r: float,
+    alpha_lambda: float,
+) -> DICESaddlePoint:
+    """The saddle point of the regularised DICE Lagrangian over the empirical MDP, ζ unconstrained, in float64.
+
+    With d = d^D(s, a) the data's per-step distribution (D = diag d), μ = μ̂₀π,
+    F = γP̂π − I [SK, SK] and n = 1 − γ Σ_s' P̂(s'|s, a), this is the Lagrangian
+    of :mod:`opere_rl.objectives.dice` with ν and ζ tabular:
+
+        L(ν, ζ, λ) = μᵀν + α_λ λ + ζᵀD (α_R r̂ + F ν − α_λ λ n) + α_Q/2 νᵀDν − α_ζ/2 ζᵀDζ,
+
+    min over ν, λ and max over ζ. ν and ζ range over the pairs the data visit;
+    ν is 0 elsewhere (the value the empirical MDP gives a pair never tried:
+    L has no term that pins ν there, and left free it makes L unbounded below
+    wherever π reaches such a pair). Its stationarity conditions, in ν̃ = α_Q ν
+    and λ̃ = α_Q α_λ λ, are one linear system, solved exactly:
+
+        D ν̃ + FᵀD ζ = −μ,   F ν̃ − α_Q α_ζ ζ − λ̃ n = −α_Q α_R r̂,   nᵀD ζ = 1 (α_λ > 0; else λ̃ = 0).
+
+    For α_Q > 0 it is the saddle point itself. At α_Q = 0 (DualDICE's and
+    BestDICE's setting) it is the α_Q → 0⁺ limit of the saddle points: D ζ is
+    the point nearest (in ‖·‖_{D⁻¹}) to solving the flow equations
+    (I − γP̂πᵀ) D ζ = μ restricted to the visited pairs, under nᵀD ζ = 1 when
+    α_λ > 0. So the value E_D[ζ r̂]:
+
+    - equals tabular FQE's whenever α_Q = 0 and the data visit every pair π
+      reaches (D ζ = d^π solves the flow equations, and nᵀd^π = 1);
+    - equals it for DualDICE (α_Q = 0, α_λ = 0) always: the restricted flow
+      equations are FQE's with Q = 0 on pairs never tried;
+    - departs from it for BestDICE (α_λ > 0) where π reaches pairs never
+      tried: the normalisation moves their missing mass onto the visited pairs;
+    - departs from it for α_Q > 0, coverage or not: the ν regulariser biases it.
+
+    ζ ≥ 0 (BestDICE's positivity) is not imposed. α_R and α_ζ matter only for α_Q > 0.
+
+    Args:
+        mdp: the empirical MDP of B weightings of the data.
+        policy: π [S, K].
+        gamma: discount.
+        alpha_q, alpha_zeta, alpha_r, alpha_lambda: α_Q, α_ζ, α_R, α_λ, all but α_R ≥ 0.
+
+    Raises:
+        ValueError: on a negative α_Q, α_ζ or α_λ, or a singular system (γ = 1 and π loops forever in the visited pairs).
     """
-    data = mdp.counts / mdp.counts.sum((-2, -1), keepdim=True)
-    target = occupancy / occupancy.sum((-2, -1), keepdim=True)
-    return torch.where(data > 0, target / data.clamp(min=torch.finfo(data.dtype).tiny), 0.0)
+    if min(alpha_q, alpha_zeta, alpha_lambda) < 0:
+        raise ValueError(f"need alpha_q, alpha_zeta, alpha_lambda >= 0; got {alpha_q}, {alpha_zeta}, {alpha_lambda}")
+    mdp = EmpiricalMDP(*(x.to(torch.float64) for x in mdp))
+    batch, n_states, n_actions = mdp.reward.shape
+    size = n_states * n_actions
+    d = mdp.counts.reshape(batch, size) / mdp.counts.sum((-2, -1))[:, None]
+    system, rhs = _dice_system(mdp, policy.to(torch.float64), gamma, d, alpha_q, alpha_zeta, alpha_r, alpha_lambda > 0)
+    zeta = _solve(system, rhs[..., None])[:, size : 2 * size, 0]
+    value = (d * zeta * mdp.reward.reshape(batch, size)).sum(-1)
+    return DICESaddlePoint(zeta=zeta.reshape(batch, n_states, n_actions), value=value)
 
 
-def dice_value(mdp: EmpiricalMDP, occupancy: torch.Tensor, *, self_normalised: bool) -> torch.Tensor:
-    """[B]: the expected discounted return from μ̂₀ from the correction w: V = L^π · E_D[w r].
+def _dice_system(
+    mdp: EmpiricalMDP,
+    policy: torch.Tensor,
+    gamma: float,
+    d: torch.Tensor,
+    alpha_q: float,
+    alpha_zeta: float,
+    alpha_r: float,
+    normalised: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stationarity system of :func:`dice_saddle_point` in (ν̃, ζ, λ̃): matrix [B, 2SK+1, 2SK+1], right side [B, 2SK+1].
 
-    E_D[w r] is the per-step average reward under d̄^π (DICE's normalised value
-    ρ); the conversion factor L^π = Σ d^π is the expected discounted episode
-    length under π, which is 1 / (1 − γ) when episodes never terminate, giving
-    DICE's usual V = ρ / (1 − γ). ``self_normalised`` (BestDICE's normalisation
-    constraint E_D[w] = 1) divides by E_D[w], which is 1 unless π reaches pairs
-    the data never visit: without it (DualDICE) their reward counts as 0, with it
-    as the average.
+    d [B, SK] is d^D. Rows of a pair the data never visit set its ν̃ and ζ to 0;
+    without normalisation the last row sets λ̃ to 0.
     """
-    data = mdp.counts / mdp.counts.sum((-2, -1), keepdim=True)
-    correction = dice_correction(mdp, occupancy)
-    rho = (data * correction * mdp.reward).sum((-2, -1))
-    if self_normalised:
-        rho = rho / (data * correction).sum((-2, -1))
-    return occupancy.sum((-2, -1)) * rho
+    batch, size = d.shape
+    seen = (d > 0).to(d.dtype)
+    mask = seen[:, :, None] * seen[:, None, :]
+    eye = torch.eye(size, dtype=d.dtype).expand(batch, size, size)
+    flow = (gamma * policy_transition(mdp.transition, policy) - eye) * mask  # F on the visited pairs
+    n = (1.0 - gamma * mdp.transition.sum(-1)).reshape(batch, size) * seen
+    unseen = torch.diag_embed(1.0 - seen)
+    column = torch.zeros(batch, size, 1, dtype=d.dtype)
+    nu_rows = torch.cat([torch.diag_embed(d) + unseen, flow.transpose(-1, -2) * d[:, None, :], column], -1)
+    zeta_rows = torch.cat([flow, unseen - alpha_q * alpha_zeta * torch.diag_embed(seen), -n[..., None]], -1)
+    if normalised:
+        last = torch.cat([column.transpose(-1, -2), (d * n)[:, None, :], torch.zeros(batch, 1, 1, dtype=d.dtype)], -1)
+    else:
+        last = torch.cat([column.transpose(-1, -2), column.transpose(-1, -2), torch.ones(batch, 1, 1, dtype=d.dtype)], -1)
+    mu = (mdp.initial[..., None] * policy).reshape(batch, size) * seen
+    reward = mdp.reward.reshape(batch, size) * seen
+    rhs = torch.cat([-mu, -alpha_q * alpha_r * reward, torch.full((batch, 1), float(normalised), dtype=d.dtype)], -1)
+    return torch.cat([nu_rows, zeta_rows, last], -2), rhs
 
 
 def state_values(q: torch.Tensor, policy: torch.Tensor) -> torch.Tensor:
