@@ -7,11 +7,14 @@ analytic (sample std / sqrt(n) over episodes) for the mean-type estimators
 bootstrap std for the others; the
 interval is the percentile bootstrap over episodes for every method.
 
-The tabular DICE estimators find the correction w(s, a) = d̄^π(s, a) / d^D(s, a)
-and the per-step normalised value ρ = E_D[w r]; the expected discounted return
-is V = L^π ρ, with L^π the expected discounted episode length under π
-(1 / (1 − γ) when episodes never terminate); see
-:func:`opere_rl.ope.tabular.dice_value`.
+The tabular DICE estimators solve the regularised DICE Lagrangian over the
+empirical MDP with the settings of :data:`~opere_rl.objectives.DICE_VARIANTS`
+(ζ unconstrained: BestDICE's ζ ≥ 0 is not imposed) and report E_D[ζ r];
+see :func:`opere_rl.ope.tabular.dice_saddle_point`. At those settings
+(α_Q = 0) DualDICE equals tabular FQE; BestDICE equals it where the data visit
+every pair the target policy reaches, and differs where they do not (its
+normalisation E_D[ζ (1 − γ')] = 1 moves the unvisited pairs' mass onto the
+visited ones).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 
 from opere_rl.errors import OpereError
+from opere_rl.objectives import DICE_VARIANTS
 from opere_rl.ope import importance, tabular as tab
 from opere_rl.ope.bootstrap import bootstrap_estimates, bootstrap_weights, percentile_interval, standard_error
 from opere_rl.ope.collected import contiguous_episodes
@@ -77,6 +81,7 @@ def estimate(
     q_function: QFunction | None = None,
     neural: NeuralTraining | None = None,
     keys: OPEKeys = OPEKeys(),
+    complete_episodes: bool = False,
 ) -> OPEResult:
     """Estimate E_π[Σ_t γ^t r_t] of ``target_policy`` from the logged episodes in ``data``.
 
@@ -84,9 +89,12 @@ def estimate(
         data: logged steps: flat [N] in the key contract (an episode id per
             step), TorchRL collector output as collected (any batch shape,
             episodes by ``("collector", "traj_ids")``, ended by the done,
-            terminated or truncated flag under ``keys.next``; episodes still running are left
-            out with a warning), or a replay buffer holding either (read in
+            terminated or truncated flag under ``keys.next``), or a replay buffer holding either (read in
             time order; see :func:`opere_rl.ope.collected.contiguous_episodes`).
+            Whichever key names the episodes (``keys.episode``, e.g.
+            ``("collector", "traj_ids")``, or the collector's), an episode with
+            no end flag at its last step is still running and is left out with
+            a warning, unless ``complete_episodes``.
             Reads ``keys.reward`` (under ``keys.next``, float [N, 1]) and, by method, ``keys.action``
             (indices [N] or one-hot [N, K]), ``keys.action_log_prob`` (the
             behaviour log-probability [N], ``"sample_log_prob"`` where absent;
@@ -103,7 +111,8 @@ def estimate(
             ``tabular=True``; else the direct method, the mean over episodes of
             Σ_a π(a|s_0) Q(s_0, a) of a given ``q_function``, or of an MLP trained
             with :class:`~opere_rl.objectives.FQELoss` when ``neural`` is given),
-            ``dualdice``, ``bestdice`` (exact with ``tabular=True``; else an MLP
+            ``dualdice``, ``bestdice`` (with ``tabular=True`` the exact saddle point of their Lagrangian,
+            ζ unconstrained, on the empirical MDP; else an MLP
             correction trained with :class:`~opere_rl.objectives.DICELoss`, which
             needs ``neural``).
         gamma: discount factor in [0, 1].
@@ -122,6 +131,9 @@ def estimate(
             ``batch_size``, ``lr``, ...); they read ``keys.observation`` (int64 indices,
             one-hot encoded, or float features), ``keys.terminated`` and ``keys.next``.
         keys: the keys to read.
+        complete_episodes: every episode in ``data`` is complete, whether or not
+            an end flag marks its last step (data cut at a time limit without a
+            truncated flag, or with no end flags at all): none is left out.
 
     The Q model of ``dr``/``wdr``/non-tabular ``fqe`` (given or trained), the
     neural DICE correction and the behaviour propensities are held fixed across
@@ -138,14 +150,17 @@ def estimate(
         >>> n = 2000  # one-step episodes of a 2-armed bandit (means 0 and 1), uniform behaviour
         >>> action = torch.randint(0, 2, (n,), generator=g)
         >>> data = TensorDict({"action": action, "action_log_prob": torch.full((n,), math.log(0.5)),
-        ...     "episode": torch.arange(n), "next": {"reward": action.float().unsqueeze(-1)}}, [n])
+        ...     "episode": torch.arange(n),
+        ...     "next": {"reward": action.float().unsqueeze(-1), "done": torch.ones(n, 1, dtype=torch.bool)}}, [n])
         >>> target = lambda td: td.set(("target", "action_probs"), torch.tensor([[0.2, 0.8]]).expand(td.shape[0], 2))
         >>> result = estimate(data, target, method="wis", gamma=1.0)
         >>> round(result.value, 1), result.ci_low < 0.8 < result.ci_high, result.n_episodes
         (0.8, True, 2000)
     """
     _check_arguments(method, gamma, tabular, n_bootstrap, confidence, neural)
-    data, lengths = contiguous_episodes(data, episode_key=keys.episode, next_key=keys.next, end_flags=keys.end_flags)
+    data, lengths = contiguous_episodes(
+        data, episode_key=keys.episode, next_key=keys.next, end_flags=keys.end_flags, complete_episodes=complete_episodes
+    )
     estimator, terms = _estimator(method, data, target_policy, lengths, gamma, tabular, q_function, keys, neural, seed)
     n_episodes = len(lengths)
     value = float(estimator(torch.ones(1, n_episodes, dtype=torch.float64))[0])
@@ -297,6 +312,7 @@ def _table(
     next_probs = target_action_probs(target_policy, next_data, keys.action_probs)
     policy = probs.new_zeros(len(seen), probs.shape[-1])
     policy[compact] = torch.cat([probs, next_probs])
+    policy = policy / policy.sum(-1, keepdim=True).clamp(min=torch.finfo(policy.dtype).tiny)  # float32 rows sum to 1 ± 1e-7
     return _Table(
         state=compact[: len(state)],
         action=_actions(data, probs.shape[-1], keys),
@@ -337,18 +353,17 @@ def _tabular_q(table: _Table, gamma: float) -> torch.Tensor:
     return tab.tabular_fqe(mdp, table.policy, gamma)[0]
 
 
-def _tabular_dice_value(table: _Table, gamma: float, self_normalised: bool, weights: torch.Tensor) -> torch.Tensor:
-    """[B]: tabular DICE's value (see :func:`opere_rl.ope.tabular.dice_value`) under episode weights [B, E]."""
-    mdp = _empirical_mdp(table, weights)
-    occupancy = tab.discounted_occupancy(mdp, table.policy, gamma)
-    return tab.dice_value(mdp, occupancy, self_normalised=self_normalised)
+def _tabular_dice_value(table: _Table, gamma: float, variant: str, weights: torch.Tensor) -> torch.Tensor:
+    """[B]: the tabular saddle point of DICE ``variant``'s Lagrangian (ζ unconstrained) under episode weights [B, E]."""
+    settings = {k: float(v) for k, v in DICE_VARIANTS[variant].items() if k != "positive_zeta"}
+    return tab.dice_saddle_point(_empirical_mdp(table, weights), table.policy, gamma, **settings).value
 
 
 def _tabular_estimator(method: str, table: _Table, gamma: float) -> Estimator:
     """The tabular method's estimator on episode weights."""
     if method == "fqe":
         return lambda weights: _tabular_fqe_value(table, gamma, weights)
-    return lambda weights: _tabular_dice_value(table, gamma, method == "bestdice", weights)
+    return lambda weights: _tabular_dice_value(table, gamma, method, weights)
 
 
 def _model_values(
