@@ -36,7 +36,7 @@ def carmen_log(radish, tmp_path_factory):
 
 
 def test_convert_then_ingest_builds_a_dataset(carmen_log, tmp_path):
-    mcap_path = tmp_path / "intel.mcap"
+    mcap_path = tmp_path / "outputs" / "intel.mcap"  # a folder not made yet, as on a fresh checkout
     converted = run_cli("convert", str(carmen_log), str(mcap_path))
     assert converted.returncode == 0, converted.stderr
     assert mcap_path.exists()

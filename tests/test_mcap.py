@@ -811,9 +811,15 @@ def test_exception_inside_with_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_writer_into_a_missing_folder(tmp_path):
+def test_writer_makes_a_missing_folder_and_names_the_file_where_it_cannot(tmp_path):
+    path = tmp_path / "no" / "such" / "run.mcap"
+    with McapSensorWriter(path) as writer:
+        writer.write(scan(T0))
+    assert list_topics(path) == {"/scan": ros2_msgs.LASER_SCAN}
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
     with pytest.raises(OpereError, match="cannot create") as caught:
-        McapSensorWriter(tmp_path / "no" / "such" / "run.mcap")
+        McapSensorWriter(blocker / "run.mcap")
     assert "run.mcap" in str(caught.value)
 
 

@@ -113,6 +113,7 @@ class McapSensorWriter:
         self._schemas: dict[str, int] = {}
         self._last_ns: dict[str, int] = {}
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # as ``ingest --out`` makes its folder
             descriptor, temporary = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".part")
         except OSError as error:
             raise OpereError(f"cannot create the file ({error.strerror})", self.path) from None
