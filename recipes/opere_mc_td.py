@@ -115,7 +115,8 @@ def train_models(cfg: DictConfig, folder: RunFolder, train, validation, device: 
         "Ours": mc("Ours"),
         "single network": mc("single network"),
         "IS": lambda value: train_is(value, train, cfg.model, training, b, seed, log("IS"), cfg.progress),
-        "FQE": lambda loss: train_fqe(loss, train, training, seed, log("FQE"), cfg.progress),
+        "FQE": lambda loss: train_fqe(loss, train, training, seed, log("FQE"), cfg.progress,
+                                      epochs=b.fqe_epochs, sweeps=b.fqe_sweeps),
         "DICE": lambda loss: train_dice(loss, train, training, b, seed, log("DICE"), cfg.progress),
     }
     untrained = make_models(cfg.model, b, cfg.env.max_steps, seed, target_scale(train.get(keys.MC_RETURN)[:]), device)

@@ -63,8 +63,10 @@ baselines:
   is_weight_clip: 10.0  # each cumulative weight Π ρ clipped here (fixed a priori, not tuned)
   bc_epochs: 20      # behaviour cloning of π_B for IS (candidate features only: cheap)
   bc_lr: 1.0e-2
-  fqe_tau: 0.01
-  dice: bestdice
+  is_network: finite_horizon  # IS's value network: Ours' (b(τ) + image residual, same encoders and budget); image_only: the paper's
+  fqe_epochs: null   # FQE's gradient budget in epochs (train.batch_size, train.lr), a hard target copy after each; null: train.epochs, Ours' budget
+  fqe_sweeps: null   # FQE's b(τ): backward-induction sweeps at each copy (arithmetic on one forward pass: no gradients); null: one per step of the mission budget (env.max_steps)
+  dice: primal       # the per-state DICE column and planner: primal-regularised (α_Q = 1, α_ζ = 0, no λ: its ν is Q^π); bestdice: the policy-value setting, whose ν is not a value
 
 regret:
   per_episode: 4     # evenly spaced branching steps examined per test episode

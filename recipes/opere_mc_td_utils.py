@@ -41,7 +41,7 @@ from opere_rl.envs.simulate import episode_seed
 from opere_rl.errors import OpereError
 from opere_rl.modules import (
     MinEnsembleValue, candidate_score_module, eval_mode,
-    fit_time_baselines, make_value_ensemble, set_output_scale,
+    fit_time_baselines, make_value_ensemble, set_output_scale, time_baseline_of,
 )
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import write_action_log_prob
@@ -343,6 +343,9 @@ def make_env(env_cfg, env_name: str, world: str | int, *, seed: int, kth_plan: s
     return ExplorationEnv(env_name, world_seed=int(world), **common)
 
 
+#: IS's value network (``baselines.is_network``): Ours' (finite-horizon where Ours is), or the paper's image-only one.
+IS_NETWORKS = ("finite_horizon", "image_only")
+
 #: Each model's checkpoint name (``checkpoints/<name>.pt``).
 CHECKPOINTS = {"Ours": "ours", "single network": "single", "IS": "is", "FQE": "fqe", "DICE": "dice"}
 
@@ -351,17 +354,20 @@ def make_models(model_cfg, baselines_cfg, max_steps: int, seed: int, scale: tupl
                 device: torch.device) -> dict[str, torch.nn.Module]:
     """The untrained models by name (:data:`CHECKPOINTS`), initialised under ``seed``, on ``device``: the
     min-ensemble ("Ours"; finite-horizon over ``max_steps`` where ``model_cfg.time_left``), a single network
-    like it, IS's ensemble (image-only), and the FQE and DICE losses (their networks' outputs in ``scale``;
-    FQE's Q finite-horizon like Ours)."""
+    like it, IS's ensemble (like Ours, or the paper's image-only network where ``baselines_cfg.is_network`` is
+    ``"image_only"``), and the FQE and DICE losses (their Q, ν and ζ finite-horizon like Ours; else outputs in ``scale``)."""
     m = model_cfg
     horizon = max_steps if m.time_left else None  # None: the paper's image-only network
+    if baselines_cfg.is_network not in IS_NETWORKS:
+        raise OpereError(f"baselines.is_network must be one of {', '.join(IS_NETWORKS)}, got {baselines_cfg.is_network!r}",
+                         "baselines.is_network")
     common = dict(hidden=m.hidden, pretrained=m.pretrained, seed=seed)
     models = {
         "Ours": make_value_ensemble(m.members, horizon=horizon, **common),
         "single network": make_value_ensemble(1, horizon=horizon, **common),
-        "IS": make_value_ensemble(m.members, **common),
+        "IS": make_value_ensemble(m.members, horizon=horizon if baselines_cfg.is_network == "finite_horizon" else None, **common),
         "FQE": fqe_loss(m, baselines_cfg, seed, scale, horizon),
-        "DICE": dice_loss(m, baselines_cfg, seed, scale),
+        "DICE": dice_loss(m, baselines_cfg, seed, scale, horizon),
     }
     return {name: module.to(device) for name, module in models.items()}
 
@@ -471,8 +477,10 @@ def validation_nrmse(value: MinEnsembleValue, data: TensorDictBase) -> float:
 
 def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training: OfflineTraining, cfg, seed: int, log,
              progress: bool = False) -> MinEnsembleValue:
-    """The IS baseline as OPERE ran it: clone π_B from the logged actions, then regress V on the
-    per-decision importance-weighted returns G_t (``ISValueLoss``'s targets over whole episodes)."""
+    """The IS baseline: clone π_B from the logged actions, then regress ``value`` on the per-decision
+    importance-weighted returns G_t (``ISValueLoss``'s targets over whole episodes) with ``training``, Ours'
+    budget; a finite-horizon value (Ours' network) first gets its b(τ) and residual units from those targets
+    (:func:`fit_output_units`), the paper's image-only one their mean and std."""
     behaviour = candidate_network(model_cfg, keys.LOGITS, seed, images=False)
     bc_training = OfflineTraining(epochs=cfg.bc_epochs, batch_size=training.batch_size, lr=cfg.bc_lr)
     train_offline(
@@ -483,7 +491,7 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
     write_action_log_prob(behaviour, cloned)
     targets = ISValueLoss(value, gamma=cfg.gamma, clip=cfg.is_clip, weight_clip=cfg.is_weight_clip).targets(cloned)
     cloned.set("is_return", targets)
-    set_output_scale(value, *target_scale(targets))
+    fit_output_units(value, cloned, "is_return")
     loss = MCValueLoss(value)
     loss.set_keys(mc_return="is_return")
     train_offline(loss, cloned, training, seed=seed, on_epoch=log, desc="IS", progress=progress)
@@ -492,33 +500,177 @@ def train_is(value: MinEnsembleValue, data: TensorDictBase, model_cfg, training:
 
 def fqe_loss(model_cfg, cfg, seed: int, scale: tuple[float, float], horizon: int | None = None) -> FQELoss:
     """FQE with a per-candidate Q network (same encoders as the value ensemble); with a mission budget of
-    ``horizon`` steps a finite-horizon Q(s, a, τ) = b(τ) + residual, 0 with no time left (its units fitted by
+    ``horizon`` steps a finite-horizon Q(s, a, τ) = b(τ) + residual, 0 with no time left (b fitted by
     :func:`train_fqe`), else outputs in ``scale`` units (the MC returns'). Its state dict is the checkpoint."""
     network = candidate_network(model_cfg, keys.ACTION_VALUE, seed, scale=None if horizon else scale, horizon=horizon)
-    return FQELoss(network, gamma=cfg.gamma, tau=cfg.fqe_tau)
+    return FQELoss(network, gamma=cfg.gamma)
 
 
-def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log, progress: bool = False) -> FQELoss:
-    """FQE's regression on ``data``; a finite-horizon Q first gets its b(τ) and residual units from ``data``'s
-    MC returns (:func:`fit_output_units`), in the target network too, so that it starts as Time-only."""
-    if keys.TIME_LEFT in loss.q_network.in_keys:
+def fqe_sweeps(loss: FQELoss, data: TensorDictBase, sweeps: int | None) -> int:
+    """``sweeps``, or by default one per step of the horizon: the finite-horizon Q's budget, else the longest episode."""
+    if sweeps is not None:
+        if sweeps < 1:
+            raise OpereError(f"need at least one FQE sweep, got {sweeps}", "baselines.fqe_sweeps")
+        return int(sweeps)
+    baseline = time_baseline_of(loss.q_network)
+    return baseline.horizon if baseline is not None else int(data.get(keys.STEP)[:].max()) + 1
+
+
+def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, seed: int, log, progress: bool = False, *,
+              epochs: int | None = None, sweeps: int | None = None) -> FQELoss:
+    """FQE of the target policy on ``data``: ``epochs`` epochs (default ``training.epochs``, Ours' budget) of
+    regression of Q(s, a) on r + γ' Σ_a' π(a'|s') Q_target(s', a') (π the target policy's,
+    ``("next", "target", "action_probs")``), with a hard copy of Q into the target network before the first
+    epoch and after every epoch (each epoch one fitted Bellman backup).
+
+    A finite-horizon Q = b(τ) + residual needs one backup per step of the horizon to evaluate the target
+    policy, far more than the budget's epochs (100 steps against 6; one epoch of the default Q on 1200 steps of
+    32x32 images costs ~15 s on one CPU thread). So its b(τ) is computed by backward induction over τ instead
+    of by gradients, at every copy: with the residual fixed, ``sweeps`` sweeps (default :func:`fqe_sweeps`: one
+    per step of the horizon, which makes it exact) of b(τ) ← mean over the steps with τ left of
+    r + γ' Σ_a' π (b(τ') + residual(s', a')) − residual(s, a), on the residual's outputs over ``data``
+    computed once per copy (one forward pass: a next state that is the next row's state is read from it). b
+    then makes the Bellman residual average 0 at every τ, the least-squares b for the fixed residual, and
+    carries the target policy's mean backup over the whole horizon; the residual (its output layer zero at
+    first, its units the std of the MC returns around their mean per τ: units only) learns the states'
+    differences from it over the epochs. Nothing is fitted to behaviour returns. Without a time baseline
+    (the paper's image-only Q) the epochs' copies are all there is. BatchNorm statistics are re-estimated
+    (precise BN) before every copy. ``log(epoch, metrics)`` per epoch."""
+    baseline = time_baseline_of(loss.q_network)
+    if baseline is not None:
         fit_output_units(loss.q_network, data)
+        baseline.values.zero_()  # units only: b comes from the backups
+    n_sweeps = fqe_sweeps(loss, data, sweeps)
+    budget = OfflineTraining(epochs=training.epochs if epochs is None else int(epochs), batch_size=training.batch_size,
+                             lr=training.lr, weight_decay=training.weight_decay, max_grad_norm=training.max_grad_norm,
+                             precise_bn=training.precise_bn, precise_bn_batch_size=training.precise_bn_batch_size)
+
+    def copy() -> None:
+        if baseline is not None:
+            fqe_baseline_induction(loss, data, n_sweeps)
         loss.target_q_network_params.data.update_(loss.q_network_params.data)
-    train_offline(loss, data, training, seed=seed, after_step=loss.update_target, on_epoch=log, desc="FQE", progress=progress)
+
+    def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
+        copy()
+        if log is not None:
+            log(epoch, metrics)
+
+    copy()
+    train_offline(loss, data, budget, seed=seed, on_epoch=on_epoch, desc="FQE", progress=progress,
+                  calibrate_each_epoch=True)
     return loss.eval()
 
 
-def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float]) -> DICELoss:
-    """DICE (``cfg.dice``: BestDICE by default) with per-candidate ν (a Q function: outputs in ``scale``
-    units) and ζ (a density ratio around 1: unscaled) networks."""
-    nu = candidate_network(model_cfg, keys.DICE_NU, seed, scale=scale)
-    zeta = candidate_network(model_cfg, keys.DICE_ZETA, seed + 1)
+def next_state_rows(data: TensorDictBase, in_keys) -> torch.Tensor:
+    """Per step of ``data`` [N], the row holding its next state (every key of ``in_keys`` under ``"next"`` equal
+    to that row's), or −1: the next row where it does, as the key contract lays episodes out."""
+    n = data.shape[0]
+    same = torch.ones(max(n - 1, 0), dtype=torch.bool)
+    for key in in_keys:
+        now, nxt = data.get(key)[:], data.get((keys.NEXT, key))[:]
+        same &= (now[1:] == nxt[:-1]).reshape(n - 1, -1).all(-1)
+    rows = torch.full((n,), -1, dtype=torch.long)
+    rows[:-1] = torch.where(same, torch.arange(1, n), -1)
+    return rows
+
+
+@torch.no_grad()
+def baseline_induction(network, params, out_key: str, data: TensorDictBase, discount: torch.Tensor, sweeps: int) -> None:
+    """Backward induction over τ of a finite-horizon Q's b(τ) (``network`` with ``params``, writing ``out_key``
+    [N, K]) on ``data`` with its residual fixed: ``sweeps`` sweeps of b(τ) ← mean over the steps with τ left of
+    r + γ' Σ_a' π(a'|s') (b(τ') + residual(s', a')) − residual(s, a), γ' = ``discount`` [N, 1] (:func:`train_fqe`)."""
+    baseline = time_baseline_of(network)
+    next_td = data.get(keys.NEXT)
+    tau, tau_next = data.get(keys.TIME_LEFT)[:], next_td.get(keys.TIME_LEFT)[:]
+    with params.to_module(network):
+        q = batched_eval(network, data.select(*network.in_keys), (out_key,)).get(out_key)
+        rows = next_state_rows(data, network.in_keys)
+        q_next = torch.zeros_like(q)
+        q_next[rows >= 0] = q[rows[rows >= 0]]
+        left = torch.nonzero((rows < 0) & (tau_next.reshape(-1) > 0)).squeeze(-1)
+        if left.numel():
+            q_next[left] = batched_eval(network, gather_rows(next_td.select(*network.in_keys), left), (out_key,)).get(out_key)
+    residual = q.gather(-1, data.get(keys.ACTION)[:].unsqueeze(-1)) - baseline(tau)  # [N, 1]
+    residual_next = q_next - baseline(tau_next)  # [N, K]
+    probs, mask = next_td.get(keys.TARGET_ACTION_PROBS)[:], next_td.get(keys.CANDIDATE_MASK, default=None)
+    mask = None if mask is None else mask[:]
+    reward = next_td.get(keys.REWARD)[:]
+    for _ in range(sweeps):
+        q_next = torch.where(tau_next > 0, baseline(tau_next) + residual_next, torch.zeros_like(residual_next))
+        baseline.fit(tau, reward + discount * fqe_state_value(q_next, probs, mask) - residual)
+
+
+def fqe_baseline_induction(loss: FQELoss, data: TensorDictBase, sweeps: int) -> None:
+    """:func:`baseline_induction` of a finite-horizon FQE Q's b(τ), γ' = γ (1 − terminated) as FQE's targets."""
+    next_td = data.get(keys.NEXT)
+    flags = next_td.get(keys.TERMINATED, default=next_td.get(keys.DONE))[:]
+    discount = float(loss.value_estimator.gamma) * (~flags).float()
+    baseline_induction(loss.q_network, loss.q_network_params, keys.ACTION_VALUE, data, discount, sweeps)
+
+
+def dice_loss(model_cfg, cfg, seed: int, scale: tuple[float, float], horizon: int | None = None) -> DICELoss:
+    """DICE (``cfg.dice``: the primal-regularised variant by default, whose ν is Q^π) with per-candidate ν and
+    ζ networks; with a mission budget of ``horizon`` steps both finite-horizon (they read ``time_left``; units
+    set by :func:`train_dice`), else ν's outputs in ``scale`` units and ζ unscaled."""
+    if cfg.dice not in DICE_VARIANTS:
+        raise OpereError(f"baselines.dice must be one of {', '.join(DICE_VARIANTS)}, got {cfg.dice!r}", "baselines.dice")
+    nu = candidate_network(model_cfg, keys.DICE_NU, seed, scale=None if horizon else scale, horizon=horizon)
+    zeta = candidate_network(model_cfg, keys.DICE_ZETA, seed + 1, horizon=horizon)
     return DICELoss(nu, zeta, gamma=cfg.gamma, **DICE_VARIANTS[cfg.dice])
 
 
 def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, cfg, seed: int, log, progress: bool = False) -> DICELoss:
+    """DICE's gradient descent–ascent on ``data`` with ``training``. First: the initial term's weight (the
+    dataset's share of first steps, :class:`~opere_rl.objectives.DICELoss`); for finite-horizon ν and ζ, ν's
+    b(τ) and units from the MC returns (:func:`fit_output_units`; a start only: the saddle point is the same)
+    and ζ a constant 1 / (share of steps that end), where E_D[ζ n] = 1, in units of itself (its square root
+    with ``positive_zeta``).
+
+    Raises:
+        OpereError: γ = 1 and no step of ``data`` ends (no termination and no ``("next", "time_left")`` that
+            reaches 0): the Lagrangian then has no saddle point.
+    """
+    ends = 1.0 - dice_discount(loss, data) / max(loss.gamma, 1e-12)
+    if loss.gamma >= 1.0 and not bool((ends > 0).any()):
+        raise OpereError(
+            "DICE with gamma = 1 needs steps that end, and none does (nothing terminated, no time_left reaching 0): "
+            "add the time left (opere_rl.data.with_time_left) or terminate the episodes, or use gamma < 1", "data",
+        )
+    step = data.get(keys.STEP)[:]
+    loss.first_step_share = float((step == 0).double().mean())
+    if keys.TIME_LEFT in loss.nu_network.in_keys:
+        fit_output_units(loss.nu_network, data)
+        level = 1.0 / float(ends.double().mean()) if loss.gamma >= 1.0 else 1.0 / (1.0 - loss.gamma)
+        level = level ** 0.5 if loss.positive_zeta else level
+        time_left = data.get(keys.TIME_LEFT)[:]
+        fit_time_baselines(loss.zeta_network, time_left, torch.full((time_left.shape[0],), level))
+        set_output_scale(loss.zeta_network, 0.0, level)
     train_offline(loss, data, training, seed=seed, on_epoch=log, desc=f"DICE ({cfg.dice})", progress=progress)
     return loss.eval()
+
+
+def dice_discount(loss: DICELoss, data: TensorDictBase) -> torch.Tensor:
+    """γ' [N] of every step of ``data`` as the DICE loss sees it (:meth:`~opere_rl.objectives.DICELoss.discount`)."""
+    return loss.discount(data.get(keys.NEXT).select(*(k for k in (keys.TERMINATED, keys.DONE, keys.TIME_LEFT)
+                                                     if k in data.get(keys.NEXT).keys()))).reshape(-1)
+
+
+def dice_estimate(loss: DICELoss, data: TensorDictBase, batch_size: int = 256) -> dict[str, float]:
+    """The policy value of a trained DICE over all of ``data``: ``value`` = E_D[ζ r] / E_D[ζ n] (BestDICE's
+    self-normalised estimate; E_D[ζ r] without λ) and ``normaliser`` = E_D[ζ n], 1 at the saddle point
+    (n = 1 − γ', ζ at the logged actions, eval mode)."""
+    zeta = []
+    with torch.no_grad(), eval_mode(loss.zeta_network):
+        for start in range(0, data.shape[0], batch_size):
+            rows = torch.arange(start, min(start + batch_size, data.shape[0]))
+            batch = gather_rows(data, rows).to(module_device(loss))
+            zeta.append(loss.correction(batch).reshape(-1).double().cpu())
+    zeta = torch.cat(zeta)
+    mass = zeta * (1.0 - dice_discount(loss, data).double())
+    weighted = zeta * data.get((keys.NEXT, keys.REWARD))[:].reshape(-1).double()
+    normaliser = float(mass.mean())
+    value = float(weighted.mean()) / normaliser if loss.alpha_lambda > 0 else float(weighted.mean())
+    return {"value": value, "normaliser": normaliser}
 
 
 # ---- value predictions on test episodes ------------------------------------------------------
@@ -529,7 +681,8 @@ def ensemble_predictions(value: MinEnsembleValue, data: TensorDictBase) -> dict[
 
 
 def q_state_values(loss: FQELoss | DICELoss, data: TensorDictBase) -> torch.Tensor:
-    """V(s) = Σ_a π(a|s) Q(s, a) [N] of FQE's Q network or DICE's ν (its Q^π)."""
+    """V(s) = Σ_a π(a|s) Q(s, a) [N] of FQE's Q network or DICE's ν (Q^π with the ``primal`` variant; with
+    BestDICE a Q of a shifted reward, not a value)."""
     network = loss.q_network if isinstance(loss, FQELoss) else loss.nu_network
     params = loss.q_network_params if isinstance(loss, FQELoss) else loss.nu_network_params
     out_key = keys.ACTION_VALUE if isinstance(loss, FQELoss) else keys.DICE_NU
