@@ -266,6 +266,71 @@ def test_dice_loss_converges_on_a_tiny_mdp(variant: str) -> None:
         assert out["normaliser"] == pytest.approx(1.0, abs=1e-3)
 
 
+def test_primal_dice_nu_is_q_pi_on_a_bandit() -> None:
+    """The primal-regularised variant (α_Q = 1, α_ζ = 0, no λ): maximising over ζ forces every Bellman residual
+    to 0, so ν(a) is the logged mean reward of arm a (Q^π on the data) and Σ_a π ν the target's value."""
+    name = "bandit"
+    mdp, target = MDPS[name], POLICIES[name][1]
+    _, steps = one_hot_steps(name, 2000, seed=0)
+    torch.manual_seed(0)
+    features = steps["observation"].shape[-1]
+    nu = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["nu"])
+    zeta = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["zeta"])
+    loss = DICELoss(nu, zeta, gamma=mdp.gamma, first_step_share=1.0, **DICE_VARIANTS["primal"])
+    optimiser = torch.optim.SGD(loss.parameters(), lr=0.1)
+    for _ in range(1000):
+        out = loss(steps)
+        optimiser.zero_grad()
+        (out["loss_nu"] + out["loss_zeta"] + out["loss_lambda"]).backward()
+        optimiser.step()
+    actions, rewards = steps["action"], steps["next", "reward"][:, 0]
+    means = torch.stack([rewards[actions == a].mean() for a in range(3)])
+    with torch.no_grad():
+        q = nu(steps[:1].clone())["nu"][0]
+        value = loss.state_value(steps[:1]).item()
+    torch.testing.assert_close(q, means, atol=1e-2, rtol=0)
+    assert value == pytest.approx(float(torch.as_tensor(target[0], dtype=torch.float32) @ means), abs=1e-2)
+    assert abs(value - exact_value(mdp, target)) < 0.05
+
+
+def test_dice_ends_where_no_time_is_left_and_without_an_end_has_no_saddle_point() -> None:
+    """With γ = 1 and truncated (not terminated) ends, nothing ends a step: adding a constant to ν changes no
+    Bellman residual (ζ's loss) and moves ν's loss by that constant (the initial term's), without bound. ``("next", "time_left")``
+    reaching 0 ends the step (γ' = 0), so the constant then changes the residuals at the mission's last steps."""
+    mdp = MDPS["chain"]
+    _, steps = one_hot_steps("chain", 20, seed=0)
+    steps["next", "truncated"] = steps["next", "done"].clone()
+    steps["next", "terminated"] = torch.zeros_like(steps["next", "done"])
+    features = steps["observation"].shape[-1]
+    torch.manual_seed(0)
+    nu_net, zeta_net = nn.Linear(features, 2), nn.Linear(features, 2)
+    nu = TensorDictModule(nu_net, in_keys=["observation"], out_keys=["nu"])
+    zeta = TensorDictModule(zeta_net, in_keys=["observation"], out_keys=["zeta"])
+    share = float((steps["step"] == 0).float().mean())
+    loss = DICELoss(nu, zeta, gamma=1.0, first_step_share=share)
+
+    def shifted(data: TensorDict, c: float) -> TensorDict:
+        with torch.no_grad():
+            nu_net.bias.add_(c)
+            out = loss(data)
+            nu_net.bias.sub_(c)
+        return out
+
+    base, up = shifted(steps, 0.0), shifted(steps, 5.0)
+    torch.testing.assert_close(up["loss_zeta"], base["loss_zeta"])
+    torch.testing.assert_close(up["loss_nu"] - base["loss_nu"], torch.tensor(5.0))  # the initial term's: unbounded
+    assert loss.discount(steps["next"]).min() == 1.0  # nothing ends
+    timed = steps.clone()
+    horizon = mdp.horizon
+    timed["time_left"] = (horizon - timed["step"]).float()[:, None]
+    timed["next", "time_left"] = timed["time_left"] - 1
+    ends = (timed["next", "time_left"] <= 0).float()
+    torch.testing.assert_close(loss.discount(timed["next"]), 1.0 - ends)
+    assert (ends > 0).any()
+    base, up = shifted(timed, 0.0), shifted(timed, 5.0)
+    assert not torch.allclose(up["loss_zeta"], base["loss_zeta"])
+
+
 def test_dice_loss_terms_by_hand() -> None:
     _, steps = one_hot_steps("chain", 3, seed=0)
     features = steps["observation"].shape[-1]
@@ -290,6 +355,29 @@ def test_dice_loss_terms_by_hand() -> None:
     torch.testing.assert_close(out["loss_zeta"], -(z * residual).mean() + (z * z).mean() / 2)
     torch.testing.assert_close(out["loss_lambda"], 0.3 * (1 - (z * n).mean()))
     torch.testing.assert_close(out["value_estimate"], (z * r).mean() / (z * n).mean())
+    # the initial term weighted by the dataset's share p of first steps: mean(1[step = 0] Σ_a π ν) / p, unbiased for
+    # any batch (the plain mean over the batch's first steps is 0 for a batch that holds none)
+    share = 0.2
+    weighted = DICELoss(nu, zeta, gamma=0.9, first_step_share=share)
+    weighted.lagrange.data.fill_(0.3)
+    with torch.no_grad():
+        first = (steps["step"] == 0).float()
+        v_all = (nu_net(steps["observation"]) * steps["target", "action_probs"]).sum(-1)
+    torch.testing.assert_close(weighted(steps)["loss_nu"], (first * v_all).mean() / share + (z * residual).mean())
+    later = steps[steps["step"] > 0]
+    with torch.no_grad():
+        torch.testing.assert_close(weighted(later)["loss_nu"], (z * residual)[steps["step"] > 0].mean())  # a batch without one
+    with pytest.raises(ValueError, match="first_step_share"):
+        DICELoss(nu, zeta, gamma=0.9, first_step_share=0.0)
+    # the primal variant: α_Q E[ν²] / 2 on ν, no ζ regulariser, no λ in the residual
+    primal = DICELoss(nu, zeta, gamma=0.9, **{**DICE_VARIANTS["primal"], "positive_zeta": False})
+    primal.lagrange.data.fill_(0.3)
+    with torch.no_grad():
+        z_raw = zeta_net(steps["observation"]).gather(-1, a)
+        plain = r + discount * v_next - nu_sa
+    out = primal(steps)
+    torch.testing.assert_close(out["loss_nu"], v_0 + (z_raw * plain).mean() + nu_sa.square().mean() / 2)
+    torch.testing.assert_close(out["loss_zeta"], -(z_raw * plain).mean())
 
 
 # --- neural estimators through estimate -------------------------------------------------------------

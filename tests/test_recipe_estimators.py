@@ -150,8 +150,10 @@ def test_bestdice_policy_value_and_its_normaliser(cheap_encoders) -> None:
     assert abs(estimate["normaliser"] - 1.0) < TOLERANCE
 
 
-@pytest.mark.xfail(strict=True, reason="measured: the primal setting's gradient descent-ascent (Adam, constant lr) does not "
-                   "converge here: worst (τ, s) error 85 % of the value range at lr 1e-4 after 60 epochs, 237 % at lr 1e-3")
+@pytest.mark.xfail(strict=True, reason="measured: the primal setting's gradient descent-ascent (the recipe's Adam, constant lr) "
+                   "does not converge here: worst (τ, s) error 19 % of the value range after one epoch (ν starts from the MC "
+                   "returns), then 111-366 % over 40 epochs at lr 1e-3 (also with ν's b(τ) by backward induction each epoch, "
+                   "and with α_Q = 0.1), 19 % -> 136 % at lr 1e-4")
 def test_primal_dice_per_state_values(cheap_encoders) -> None:
     """The primal-regularised DICE (the recipe's per-state column): Σ_a π ν within 5 % of the value range of V^π
     at every logged (τ, s)."""

@@ -150,7 +150,7 @@ def dice_estimator(
     episode = episode_of_step(lengths)
     reward = steps.get((NEXT, "reward")).squeeze(-1).double()
     if method == "bestdice":
-        mass = correction * (1.0 - gamma * (~steps.get((NEXT, "terminated"))).squeeze(-1).double())
+        mass = correction * (1.0 - loss.discount(steps.get(NEXT)).squeeze(-1).double())  # n = 1 − γ', as the loss ends steps
     else:
         mass = torch.ones_like(correction)
     numerator = torch.zeros(len(lengths), dtype=torch.float64).index_add_(0, episode, correction * reward)
