@@ -1,6 +1,6 @@
 """Every benchmark in one go, one JSON: ingest, simulator (env steps, ground-truth scaling), value module
 (training samples/s, online step latency, fast-path ratios), out-of-core training (peak RSS of an epoch
-over a 4 GB dataset).
+over a 4 GB dataset), the recipe's FQE epoch against Ours' epoch.
 
 Each benchmark runs in its own process (its own torch thread settings) and
 writes its JSON; this collects them, with the machine they ran on, under one
@@ -34,6 +34,7 @@ BENCHMARKS = {
     "env": ("bench_env.py", [], ["--quick"]),
     "value": ("bench_value.py", [], ["--quick"]),
     "outofcore": ("bench_outofcore.py", ["--size-gb", "4.0", "--image-size", "128"], ["--quick"]),
+    "estimators": ("bench_estimators.py", [], ["--quick"]),
 }
 
 
