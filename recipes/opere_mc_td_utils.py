@@ -603,7 +603,7 @@ def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, se
 
     A finite-horizon Q = b(τ) + residual needs one backup per step of the horizon to evaluate the target
     policy, far more than the budget's epochs (100 steps against 6; one epoch of the default Q on 1200 steps of
-    32x32 images costs ~15 s on one CPU thread). So its b(τ) is computed by backward induction over τ instead
+    32x32 images costs 12-19 s on one thread of a shared 2-core CPU: ``benchmarks/bench_estimators.py``). So its b(τ) is computed by backward induction over τ instead
     of by gradients, at every copy: with the residual fixed, ``sweeps`` sweeps (default :func:`fqe_sweeps`: one
     per step of the horizon, which makes it exact) of b(τ) ← mean over the steps with τ left of
     r + γ' Σ_a' π (b(τ') + residual(s', a')) − residual(s, a), on the residual's outputs over ``data``

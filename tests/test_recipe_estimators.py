@@ -137,7 +137,8 @@ def test_is_regression_on_ours_finite_horizon_network(cheap_encoders) -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="measured: DICE's gradient descent-ascent (Adam, constant lr, the recipe's loop) does not "
-                   "converge here: after 60 epochs value 1.32 for an exact 5.09, normaliser 1.26")
+                   "converge here: value 3.75, 6.47, 3.56, 1.63, 1.18, 1.21 after 10, 20, ..., 60 epochs for an exact 5.09, "
+                   "normaliser 0.66, 0.96, 1.02, 1.91, 1.21, 1.22")
 def test_bestdice_policy_value_and_its_normaliser(cheap_encoders) -> None:
     """BestDICE (ζ ≥ 0, λ) on the finite-horizon ν and ζ: its self-normalised policy value within 5 % of the
     exact E_{μ₀}[V^π_H], its normaliser E_D[ζ n] within 5 % of 1."""
@@ -151,9 +152,10 @@ def test_bestdice_policy_value_and_its_normaliser(cheap_encoders) -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="measured: the primal setting's gradient descent-ascent (the recipe's Adam, constant lr) "
-                   "does not converge here: worst (τ, s) error 19 % of the value range after one epoch (ν starts from the MC "
-                   "returns), then 111-366 % over 40 epochs at lr 1e-3 (also with ν's b(τ) by backward induction each epoch, "
-                   "and with α_Q = 0.1), 19 % -> 136 % at lr 1e-4")
+                   "oscillates instead of converging: worst (τ, s) error 21 % of the value range after one epoch (ν starts "
+                   "from the MC returns), lowest 13 % at epochs 5-6, then between 39 % and 112 % (112 % at epoch 60) at "
+                   "lr 1e-4; at lr 1e-3 19 % after one epoch, then 31-1008 % over 40 epochs, and with α_Q = 0.1 31-2238 %: "
+                   "ζ's objective is linear (α_ζ = 0), and the swings grow")
 def test_primal_dice_per_state_values(cheap_encoders) -> None:
     """The primal-regularised DICE (the recipe's per-state column): Σ_a π ν within 5 % of the value range of V^π
     at every logged (τ, s)."""
