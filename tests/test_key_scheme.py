@@ -7,7 +7,6 @@ from dataclasses import fields
 
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from opere_rl import keys, objectives

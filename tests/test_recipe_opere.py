@@ -132,7 +132,7 @@ def test_tables_recomputed_from_the_saved_predictions(first_run: Path) -> None:
 
     results = json.loads((first_run / "results.json").read_text())
     for env in ("corridor", "cave"):
-        nrmses, r2s, regrets, aucs, groups, diffs = [], [], [], [], [], []
+        nrmses, r2s, regrets, aucs, groups = [], [], [], [], []
         for seed in (0, 1):
             run = first_run / "runs" / env / f"seed_{seed}"
             p = load_stage(run / "predictions.pt")

@@ -11,7 +11,6 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torch.distributions import Categorical
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import A2CLoss, ClipPPOLoss, DiscreteIQLLoss, KLPENPPOLoss
