@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    CHECKPOINTS, RunFolder, RunLayout, barrier, budget, closed_loop_mission, concat_datasets, decision_points,
+    CHECKPOINTS, RunFolder, barrier, budget, concat_datasets, decision_points,
     ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
     online_settings, pick_online_setting, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
     target_scale, train_dice, train_fqe, train_is, train_mc, with_target_probs,
@@ -43,6 +43,7 @@ from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_
 from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed, simulate_dataset
 from opere_rl.envs.splits import check_env_names
+from opere_rl.evaluation import RunLayout, closed_loop_mission
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse

@@ -1,7 +1,8 @@
 """Pieces of the OPERE recipe (``opere_mc_td.py``), in TorchRL's ``sota-implementations`` shape: a run's
-folder of stage outputs (:class:`RunFolder`), the ``make_*`` factories (environments, models, online
-adapters, candidate scorers), training each estimator, predicting on the test episodes, decision
-points and closed-loop missions.
+folder of stage outputs (:class:`RunFolder`), the run's mission layout from the config (:func:`run_layout`; the
+layouts and the closed-loop missions themselves are the library's :mod:`opere_rl.evaluation`), the ``make_*``
+factories (models, online adapters, candidate scorers), training each estimator, predicting on the test
+episodes, and the regret's decision points.
 
 Every function takes plain arguments (the config's sections) and the opere_rl
 library does the work; this file only wires it the way the paper's
@@ -17,7 +18,6 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -31,17 +31,16 @@ from tqdm.auto import tqdm
 from opere_rl import keys
 from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows
-from opere_rl.envs import ExplorationEnv, World, expert_choice
+from opere_rl.envs import ExplorationEnv, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.value_planning import (
-    Scorer, ValueGuidedPlanner, best_valid, travel_steps, value_scorer, with_mission_time,
+    Scorer, best_valid, travel_steps, value_scorer, with_mission_time,
 )
 from opere_rl.envs.rollout import replay_states
 from opere_rl.envs.simulate import episode_seed
-from opere_rl.envs.sites import SITE_SPECS, mission_reset_seeds, mission_seeds, site_env, site_seed
-from opere_rl.envs.splits import world_seeds
 from opere_rl.errors import OpereError
+from opere_rl.evaluation import RunLayout, site_layout, transfer_layout
 from opere_rl.modules import (
     MinEnsembleValue, candidate_score_module, eval_mode,
     fit_time_baselines, make_value_ensemble, set_output_scale, time_baseline_of,
@@ -49,7 +48,7 @@ from opere_rl.modules import (
 from opere_rl.objectives import BehaviourCloningLoss, DICELoss, DICE_VARIANTS, FQELoss, ISValueLoss, MCValueLoss
 from opere_rl.objectives.bc import write_action_log_prob
 from opere_rl.objectives.fqe import fqe_state_value
-from opere_rl.metrics import nrmse, path_reversals, path_revisits
+from opere_rl.metrics import nrmse
 from opere_rl.online import OnlineTDAdapter
 from opere_rl.messages import Pose2D
 from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
@@ -336,89 +335,22 @@ def pick_online_setting(scores: dict[str, float], min_gain: float, per_episode: 
 
 
 # ---- factories -------------------------------------------------------------------------------
-def make_env(env_cfg, env_name: str, world: str | int, *, seed: int, kth_plan: str | None = None,
-             max_steps: int | None = None) -> ExplorationEnv:
-    """The environment of a procedural world seed ``world`` (an int) of kind ``env_name``, or, for
-    ``world="kth"``, of the floor plan file ``kth_plan`` under world seed ``seed``; ``env_cfg``'s image
-    sizes and episode length (``max_steps`` overrides it)."""
-    common = dict(camera_size=env_cfg.camera_size, map_size=env_cfg.map_size, max_steps=max_steps or env_cfg.max_steps)
-    if world == "kth":
-        return ExplorationEnv(World.from_file(kth_plan), world_seed=seed, **common)
-    return ExplorationEnv(env_name, world_seed=int(world), **common)
-
-
-#: Test missions of the transfer protocol are simulated under seed + this (never a training seed).
-TEST_SEED_OFFSET = 500_000
-
-
-@dataclass(frozen=True)
-class RunLayout:
-    """Where one (environment, seed) run's missions happen, under either protocol.
-
-    ``env(world, max_steps)`` makes the env of a world (``world``: a procedural world seed, ``"kth"``, or
-    ``"site"``); ``splits`` holds each dataset's missions as ``(world, policy, count, simulation seed)``
-    (``policy``: ``"behaviour"`` or ``"target"``; the training split may list several worlds);
-    ``evaluation_world`` hosts the regret's decision points (replaying the test missions, simulated under
-    ``test_seed``) and the closed loop, whose missions start from ``closed_loop_seeds`` and last
-    ``closed_loop_steps``; ``horizon`` is the missions' budget (what ``time_left`` counts down from);
-    ``record`` is what results.json keeps of the worlds.
-    """
-
-    protocol: str
-    env: Callable[..., ExplorationEnv]
-    horizon: int
-    splits: dict[str, list[tuple[Any, str, int, int]]]
-    evaluation_world: Any
-    test_seed: int
-    closed_loop_seeds: list[int]
-    closed_loop_steps: int
-    record: dict[str, Any]
-
-
-def transfer_layout(cfg, env_name: str, seed: int) -> RunLayout:
-    """Disjoint training, validation and test worlds (:func:`~opere_rl.envs.splits.world_seeds`), one behaviour
-    episode set per training world, and a KTH plan where present: a building never seen. The first test world
-    hosts regret and one closed-loop mission of ``closed_loop.steps``."""
-    worlds, plan = world_seeds(seed, cfg.worlds), kth_plan(cfg.kth, seed)
-    data = cfg.data
-    splits = {
-        "train": [(w, "behaviour", data.train_episodes, seed) for w in worlds["train"]],
-        "validation": [(w, "target", data.validation_episodes, seed + TEST_SEED_OFFSET) for w in worlds["validation"]],
-        "test": [(w, "target", data.test_episodes, seed + TEST_SEED_OFFSET) for w in worlds["test"]],
-    }
-    if plan is not None:
-        splits["kth"] = [("kth", "target", cfg.kth.episodes, seed + TEST_SEED_OFFSET)]
-    env = partial(make_env, cfg.env, env_name, seed=seed, kth_plan=plan)
-    record = {**worlds, "kth": Path(plan).parent.name if plan else None}
-    return RunLayout("transfer", env, cfg.env.max_steps, splits, worlds["test"][0], seed + TEST_SEED_OFFSET,
-                     [stage_seed("closed_loop", seed)], cfg.closed_loop.steps, record)
-
-
-def site_layout(cfg, env_name: str, seed: int) -> RunLayout:
-    """The paper's protocol at run ``seed``'s site (:mod:`opere_rl.envs.sites`): behaviour missions from the site's
-    start train, target-policy missions under seeds of their own validate and test, and the closed loop flies
-    ``site.closed_loop_missions`` further missions there; every mission has the site's budget."""
-    spec = SITE_SPECS[env_name]
-    budget = int(cfg.site.budget or spec.budget)
-    seeds, site = mission_seeds(seed), cfg.site
-    splits = {
-        "train": [("site", "behaviour", site.behaviour_missions, seeds["train"])],
-        "validation": [("site", "target", site.validation_missions, seeds["validation"])],
-        "test": [("site", "target", site.test_missions, seeds["test"])],
-    }
-    closed_loop = mission_reset_seeds(seed, {"closed_loop": site.closed_loop_missions})["closed_loop"]
-
-    def env(world: Any, max_steps: int | None = None) -> ExplorationEnv:
-        return site_env(env_name, seed, budget=max_steps or budget, random_start=site.starts == "random",
-                        camera_size=cfg.env.camera_size, map_size=cfg.env.map_size)
-
-    record = {"site": site_seed(seed), "size": dict(spec.world), "budget": budget, "missions": seeds, "starts": site.starts}
-    return RunLayout("site", env, budget, splits, "site", seeds["test"], closed_loop, budget, record)
-
-
 def run_layout(cfg, env_name: str, seed: int) -> RunLayout:
-    """The run's layout under ``cfg.protocol``."""
-    return (site_layout if cfg.protocol == "site" else transfer_layout)(cfg, env_name, seed)
+    """The run's layout under ``cfg.protocol`` (:mod:`opere_rl.evaluation.layouts`), from the config's sections:
+    at a site, ``cfg.site``'s mission counts, starts and budget; in transfer, ``cfg.worlds``, ``cfg.data``'s
+    episode counts, the run's KTH plan (:func:`kth_plan`) and one closed-loop mission of ``cfg.closed_loop.steps``."""
+    images = dict(camera_size=cfg.env.camera_size, map_size=cfg.env.map_size)
+    if cfg.protocol == "site":
+        site = cfg.site
+        return site_layout(env_name, seed, behaviour_missions=site.behaviour_missions,
+                           validation_missions=site.validation_missions, test_missions=site.test_missions,
+                           closed_loop_missions=site.closed_loop_missions, starts=site.starts, budget=site.budget, **images)
+    data = cfg.data
+    return transfer_layout(env_name, seed, worlds=cfg.worlds,
+                           episodes=(data.train_episodes, data.validation_episodes, data.test_episodes),
+                           max_steps=cfg.env.max_steps, closed_loop_steps=cfg.closed_loop.steps,
+                           closed_loop_seed=stage_seed("closed_loop", seed), kth_plan=kth_plan(cfg.kth, seed),
+                           kth_episodes=cfg.kth.episodes, **images)
 
 
 #: IS's value network (``baselines.is_network``): Ours' (finite-horizon where Ours is), or the paper's image-only one.
@@ -897,74 +829,6 @@ def decision_points(env: ExplorationEnv, episodes: list[TensorDictBase], seed: i
 
 def regret_picks(points: list[dict], scorer: Scorer) -> list[int]:
     return [best_valid(scorer.score(p["observation"], p["lookahead"]), p["observation"][keys.CANDIDATE_MASK]) for p in points]
-
-
-# ---- closed loop ---------------------------------------------------------------------------------
-def transition(observation: dict, next_observation: dict, reward: float, terminated: bool, truncated: bool) -> TensorDict:
-    """One real transition [1] with the value inputs at s and s' (images, and ``time_left`` where the
-    observations carry it), for the online TD(0) update."""
-    inputs = [k for k in (*IMAGE_KEYS, keys.TIME_LEFT) if k in observation]
-    td = TensorDict({k: torch.as_tensor(observation[k])[None] for k in inputs}, batch_size=[1])
-    td[keys.NEXT] = TensorDict({
-        **{k: torch.as_tensor(next_observation[k])[None] for k in inputs},
-        keys.REWARD: torch.tensor([[reward]], dtype=torch.float32),
-        keys.DONE: torch.tensor([[terminated or truncated]]),
-        keys.TERMINATED: torch.tensor([[terminated]]),
-        keys.TRUNCATED: torch.tensor([[truncated]]),
-    }, batch_size=[1])
-    return td
-
-
-def closed_loop_mission(env: ExplorationEnv, scorer: Scorer, *, seed: int, adapter: OnlineTDAdapter | None = None,
-                        hysteresis: float | None = None, replan_every: int = 1, desc: str = "", progress: bool = False) -> dict[str, Any]:
-    """One mission of ``env.max_steps`` steps where the planner goes to the best-scored candidate
-    (with ``hysteresis``, it keeps its current goal unless another scores that much higher; it reconsiders
-    a goal it pursues every ``replan_every`` cycles:
-    :class:`~opere_rl.envs.value_planning.ValueGuidedPlanner`). Observations carry the mission's ``time_left``.
-
-    With ``adapter``, its module adapts online on every real transition (TD(0)) and
-    is the one that scores. Returns the camera and LiDAR coverage fractions after each step
-    (held at their last values once exploration ends early), the areas under those curves
-    (``camera_auc``, ``lidar_auc``: fraction × seconds, trapezoids over the mission), the seconds to 70 %
-    LiDAR coverage (``lidar_time_to_70``, censored at the mission's duration: :func:`time_to_coverage`) and the
-    env's goal-guard counts at the end (``stalls``, ``goal_switches``), and the path's ``reversals``
-    and ``revisits`` (:func:`~opere_rl.metrics.path_reversals`, :func:`~opere_rl.metrics.path_revisits`).
-    """
-    observation, info = env.reset(seed=seed)
-    observation = with_mission_time(observation, env.max_steps)
-    coverage = {"camera": [info["camera_coverage"]], "lidar": [info["lidar_coverage"]]}
-    path = [observation[keys.POSE][:2].copy()]
-    if adapter is not None:
-        adapter.reset()
-    planner = ValueGuidedPlanner(scorer, hysteresis, replan_every)
-    for t in progress_bar(progress, iterable=range(env.max_steps), desc=desc, unit="step"):
-        action = planner(env, observation)
-        next_observation, reward, terminated, truncated, info = env.step(action)
-        next_observation = with_mission_time(next_observation, env.max_steps - t - 1)
-        coverage["camera"].append(info["camera_coverage"])
-        coverage["lidar"].append(info["lidar_coverage"])
-        path.append(next_observation[keys.POSE][:2].copy())
-        if adapter is not None:
-            adapter.step(transition(observation, next_observation, reward, terminated, truncated))
-        if terminated or truncated:
-            break
-        observation = next_observation
-    for series in coverage.values():
-        series.extend([series[-1]] * (env.max_steps + 1 - len(series)))
-    return {
-        **coverage,
-        **{f"{sensor}_auc": float(np.trapezoid(coverage[sensor], dx=env.step_dt_s)) for sensor in ("camera", "lidar")},
-        "lidar_time_to_70": time_to_coverage(coverage["lidar"], 0.7, env.step_dt_s),
-        "stalls": int(info["stalls"]), "goal_switches": int(info["goal_switches"]),
-        "reversals": path_reversals(path), "revisits": path_revisits(path),
-    }
-
-
-def time_to_coverage(series: list[float], level: float, step_s: float) -> float:
-    """Seconds until a coverage curve ``series`` [T+1] (one value a step of ``step_s``) first reaches ``level``;
-    the mission's whole duration T · ``step_s`` where it never does (censored at the budget)."""
-    reached = np.flatnonzero(np.asarray(series) >= level)
-    return float((reached[0] if reached.size else len(series) - 1) * step_s)
 
 
 def exploration_fraction(episode: TensorDictBase) -> torch.Tensor:

@@ -130,7 +130,8 @@ LAYERS: dict[str, int] = {
     "opere_rl.ope": 7,
     "opere_rl.envs": 8,
     "opere_rl.online": 9,
-    "opere_rl": 10, "opere_rl.cli": 10, "opere_rl.plotting": 10,  # the package's own __init__ and the entry points
+    "opere_rl.evaluation": 10,  # the protocols' mission layouts and closed-loop missions, over envs and online
+    "opere_rl": 11, "opere_rl.cli": 11, "opere_rl.plotting": 11,  # the package's own __init__ and the entry points
 }
 
 
