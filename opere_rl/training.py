@@ -20,11 +20,16 @@ training data ("precise BN", :func:`recalibrate_batchnorm`): MobileNetV3's
 BatchNorm layers average with momentum 0.01, so after a short training their
 running statistics still mix in the activations of much earlier weights and
 eval-mode predictions come out nearly constant.
+
+:func:`train_choosing_epoch` runs the same loop with the epoch chosen on
+held-out data: the network is scored before training and after every epoch
+and the weights of the best-scored epoch are kept.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from typing import Any
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
@@ -264,3 +269,53 @@ def train_offline(
         _recalibrate_loss(loss, data, training.precise_bn_batch_size, seed)
     set_mode(loss, False)
     return history
+
+
+def train_choosing_epoch(
+    loss: nn.Module,
+    data: TensorDictBase,
+    training: OfflineTraining,
+    *,
+    module: nn.Module,
+    score: Callable[[], float],
+    seed: int,
+    patience: int | None = None,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+    progress: bool = True,
+    desc: str = "train",
+) -> tuple[list[dict[str, float]], list[float]]:
+    """:func:`train_offline` with the epoch chosen on held-out data.
+
+    ``score()`` (lower is better: e.g. ``module``'s NRMSE on validation episodes, computed in eval mode)
+    is taken before training (epoch 0) and after every epoch, with the BatchNorm statistics re-estimated
+    over ``data`` first where ``training.precise_bn`` (``calibrate_each_epoch``: the network scored is the
+    one eval mode will use).
+    At the end ``module`` gets back its state (parameters and buffers) of the first epoch with the lowest
+    score. With ``patience``, training stops once that many epochs in a row did not beat the best.
+    ``on_epoch`` gets (epoch, loss means) as in :func:`train_offline`, before that epoch is scored.
+
+    Returns:
+        the loss means per epoch run (:func:`train_offline`'s) and the scores per epoch, from 0
+        (``len`` = epochs run + 1); the chosen epoch is the first index of the lowest score.
+    """
+    if patience is not None and patience < 1:
+        raise ValueError(f"patience must be at least 1, got {patience}")
+    scores: list[float] = []
+    best: dict[str, Any] = {}
+
+    def take_score(epoch: int) -> None:
+        scores.append(float(score()))
+        if len(scores) == 1 or scores[-1] < min(scores[:-1]):
+            best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+    def after_epoch(epoch: int, metrics: dict[str, float]) -> bool:
+        if on_epoch is not None:
+            on_epoch(epoch, metrics)
+        take_score(epoch + 1)
+        return patience is not None and epoch + 1 - best["epoch"] >= patience
+
+    take_score(0)
+    history = train_offline(loss, data, training, seed=seed, on_epoch=after_epoch, progress=progress, desc=desc,
+                            calibrate_each_epoch=True)
+    module.load_state_dict(best["state"])
+    return history, scores

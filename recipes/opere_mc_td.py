@@ -33,7 +33,7 @@ import numpy as np
 from opere_mc_td_utils import (
     CHECKPOINTS, RunFolder, RunLayout, barrier, budget, closed_loop_mission, concat_datasets, decision_points,
     ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
-    online_settings, pick_online_setting, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
+    online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
     target_scale, train_dice, train_fqe, train_is, train_mc, with_target_probs,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
@@ -46,7 +46,7 @@ from opere_rl.envs.splits import check_env_names
 from opere_rl.envs.value_planning import value_scorer
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import nrmse
-from opere_rl.online import OnlineTDAdapter
+from opere_rl.online import OnlineTDAdapter, pick_online_setting
 from opere_rl.predictors import fit_baselines
 from opere_rl.training import resolve_device, torch_threads
 
@@ -132,7 +132,7 @@ def adapter(cfg: DictConfig, value, setting: dict) -> OnlineTDAdapter:
 def tuning(cfg: DictConfig, models: dict, validation, curves: dict[str, list[float]]) -> dict:
     """The online setting (learning rate × trainable parameters × anchor × λ, :func:`opere_mc_td_utils.online_settings`)
     with the lowest NRMSE on the validation worlds' episodes (adaptation only where it beats none by
-    ``online.min_gain`` overall and is no worse on any episode, :func:`opere_mc_td_utils.pick_online_setting`),
+    ``online.min_gain`` overall and is no worse on any episode, :func:`~opere_rl.online.pick_online_setting`),
     with each setting's NRMSE (overall and per episode) and mean shift (the
     mean of w/ TD − w/o TD predictions: drift), and the early-stopping epochs of the validation ``curves``."""
     episodes, truth = episodes_of(validation), validation.get(keys.MC_RETURN)[:, 0]
@@ -323,6 +323,9 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"closed_loop.replan_every must be an integer >= 1, got {cfg.closed_loop.replan_every}", "closed_loop.replan_every")
     if not 0 <= cfg.online.min_gain < 1:
         raise OpereError(f"online.min_gain must be in [0, 1), got {cfg.online.min_gain}", "online.min_gain")
+    patience = cfg.train.patience
+    if patience is not None and (not isinstance(patience, int) or patience < 1):
+        raise OpereError(f"train.patience must be null (no early stop) or an integer >= 1, got {patience}", "train.patience")
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)

@@ -54,7 +54,7 @@ from opere_rl.online import OnlineTDAdapter
 from opere_rl.messages import Pose2D
 from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY, CoverageOnlyPredictor, TimeOnlyPredictor
 from opere_rl.seeding import seeded
-from opere_rl.training import OfflineTraining, module_device, train_offline
+from opere_rl.training import OfflineTraining, module_device, train_choosing_epoch, train_offline
 from shared_data import floor_plan_folder
 
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
@@ -317,24 +317,6 @@ def online_settings(online_cfg) -> dict[str, dict]:
     return settings
 
 
-def pick_online_setting(scores: dict[str, float], min_gain: float, per_episode: dict[str, list[float]] | None = None) -> str:
-    """The name of the online setting to use, from validation NRMSE ``scores`` by name: the lowest of those
-    that beat no adaptation ("none", lr 0) by the relative margin ``min_gain`` (one validation world's NRMSE
-    moves by a few percent between settings that do the same) and, given ``per_episode`` (each setting's
-    NRMSE on each validation episode, in one order), do no worse than it on any episode; "none" where no
-    setting does (a setting that blows up on one episode is not kept for a gain on the others)."""
-    if not 0 <= min_gain < 1:
-        raise ValueError(f"online.min_gain must be in [0, 1), got {min_gain}")
-    if "none" not in scores:
-        return min(scores, key=scores.get)
-
-    def safe(name: str) -> bool:
-        return per_episode is None or all(a <= b for a, b in zip(per_episode[name], per_episode["none"], strict=True))
-
-    passing = [name for name in scores if name != "none" and scores[name] <= scores["none"] * (1 - min_gain) and safe(name)]
-    return min(passing, key=scores.get) if passing else "none"
-
-
 # ---- factories -------------------------------------------------------------------------------
 def make_env(env_cfg, env_name: str, world: str | int, *, seed: int, kth_plan: str | None = None,
              max_steps: int | None = None) -> ExplorationEnv:
@@ -508,36 +490,21 @@ def train_mc(
 ) -> list[float]:
     """Offline MC pre-training (every member on ``mc_return``), outputs in the returns' units.
 
-    With ``validation`` data, early stopping on it: the ensemble's NRMSE against the validation
-    episodes' MC returns is measured before training (epoch 0: for a finite-horizon value, its time
-    baseline alone) and after each epoch, with BatchNorm statistics re-estimated over the training data
-    first (precise BN, as eval mode will use them), and the weights of the best epoch are kept; with
-    ``patience``, training stops once that many epochs in a row did not beat the best. Returns the NRMSE
-    per epoch run, from 0 ([] without validation).
+    With ``validation`` data, early stopping on it (:func:`~opere_rl.training.train_choosing_epoch`): the
+    ensemble's NRMSE against the validation episodes' MC returns is measured before training (epoch 0:
+    for a finite-horizon value, its time baseline alone) and after each epoch, with BatchNorm statistics
+    re-estimated over the training data first (precise BN, as eval mode will use them), and the weights
+    of the best epoch are kept; with ``patience``, training stops once that many epochs in a row did not
+    beat the best. Returns the NRMSE per epoch run, from 0 ([] without validation).
     """
     fit_output_units(value, data)
-    scores: list[float] = []
-    best: dict[str, Any] = {}
-
-    def score(epoch: int) -> None:
-        scores.append(validation_nrmse(value, validation))
-        if len(scores) == 1 or scores[-1] < min(scores[:-1]):  # the first best epoch, as the tuning record reports
-            best["epoch"], best["state"] = epoch, {k: v.detach().clone() for k, v in value.state_dict().items()}
-
-    def on_epoch(epoch: int, metrics: dict[str, float]) -> bool:
-        if log is not None:
-            log(epoch, metrics)
-        if validation is None:
-            return False
-        score(epoch + 1)
-        return patience is not None and epoch + 1 - best["epoch"] >= patience
-
-    if validation is not None:
-        score(0)
-    train_offline(MCValueLoss(value), data, training, seed=seed, on_epoch=on_epoch, desc=name, progress=progress,
-                  calibrate_each_epoch=validation is not None)
-    if best:
-        value.load_state_dict(best["state"])
+    loss = MCValueLoss(value)
+    if validation is None:
+        train_offline(loss, data, training, seed=seed, on_epoch=log, desc=name, progress=progress)
+        scores: list[float] = []
+    else:
+        _, scores = train_choosing_epoch(loss, data, training, module=value, score=lambda: validation_nrmse(value, validation),
+                                         seed=seed, patience=patience, on_epoch=log, progress=progress, desc=name)
     value.eval()
     return scores
 

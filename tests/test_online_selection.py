@@ -1,14 +1,11 @@
-"""The recipe's choice of online setting on validation worlds (recipes/opere_mc_td_utils.pick_online_setting)."""
+"""The choice of online setting on validation data (opere_rl.online.pick_online_setting, used by
+recipes/opere_mc_td.py and recipes/real_logs.py)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from opere_mc_td_utils import pick_online_setting  # noqa: E402
+from opere_rl.online import pick_online_setting
 
 SCORES = {"none": 0.200, "lr 1e-4, head": 0.185, "lr 1e-3, all": 0.150}  # overall validation NRMSE
 
@@ -29,7 +26,7 @@ def test_a_setting_worse_than_none_on_one_validation_episode_is_not_kept():
 
 
 def test_bad_margins_and_missing_episodes_are_errors():
-    with pytest.raises(ValueError, match=r"online.min_gain must be in \[0, 1\)"):
+    with pytest.raises(ValueError, match=r"min_gain must be in \[0, 1\)"):
         pick_online_setting(SCORES, 1.0)
     with pytest.raises(ValueError):  # one setting scored on fewer episodes than none
         pick_online_setting(SCORES, 0.05, {"none": [0.3, 0.1], "lr 1e-4, head": [0.2], "lr 1e-3, all": [0.1, 0.1]})

@@ -1,5 +1,6 @@
 """train_offline: the shared offline loop reaches the least-squares solution, is a function of its seed,
-drops one-step batches; OutputScale and the per-candidate networks."""
+drops one-step batches; train_choosing_epoch keeps the best-scored epoch's weights and stops on patience;
+OutputScale and the per-candidate networks."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from torch import nn
 
 from opere_rl.modules import CandidateScoreNet, DualEncoderValueNet, MinEnsembleValue, OutputScale, set_output_scale, squash_features
 from opere_rl.objectives import MCValueLoss
-from opere_rl.training import OfflineTraining, batches_per_epoch, recalibrate_batchnorm, train_offline
+from opere_rl.training import OfflineTraining, batches_per_epoch, recalibrate_batchnorm, train_choosing_epoch, train_offline
 
 
 def regression_data(n: int = 256) -> tuple[TensorDict, torch.Tensor]:
@@ -46,6 +47,61 @@ def test_same_seed_same_weights_other_seed_other_order() -> None:
 
     assert torch.equal(weights(1), weights(1))
     assert not torch.equal(weights(1), weights(2))
+
+
+def scripted_choice(scores: list[float], epochs: int, patience: int | None):
+    """train_choosing_epoch on the regression with ``score()`` returning ``scores`` in turn; with the
+    weights ``on_epoch`` saw after each epoch (before it is scored) and the final ones."""
+    data, _ = regression_data(64)
+    value = MinEnsembleValue(nn.Linear(3, 1), num_members=1, in_keys=("observation",), seed=0)
+    turn = iter(scores)
+    seen = [copy.deepcopy(value.state_dict())]  # epoch 0: before training
+    history, got = train_choosing_epoch(
+        MCValueLoss(value), data, OfflineTraining(epochs=epochs, batch_size=16, lr=1e-2), module=value, score=lambda: next(turn),
+        seed=0, patience=patience, on_epoch=lambda epoch, metrics: seen.append(copy.deepcopy(value.state_dict())), progress=False)
+    return history, got, seen, value.state_dict()
+
+
+def test_train_choosing_epoch_keeps_the_first_best_epoch() -> None:
+    scores = [5.0, 3.0, 4.0, 2.0, 6.0, 2.0]  # epoch 3 is best; epoch 5 only ties it
+    history, got, seen, final = scripted_choice(scores, epochs=5, patience=None)
+    assert got == scores and len(history) == 5 and len(seen) == 6
+    assert all(torch.equal(final[k], seen[3][k]) for k in final)
+    assert not torch.equal(final["members.0.weight"], seen[5]["members.0.weight"])  # the weights did move on
+
+
+def test_train_choosing_epoch_stops_after_patience_epochs_without_a_new_best() -> None:
+    history, got, seen, final = scripted_choice([5.0, 3.0, 4.0, 2.0, 6.0, 7.0, 1.0], epochs=6, patience=2)
+    assert got == [5.0, 3.0, 4.0, 2.0, 6.0, 7.0] and len(history) == 5  # epochs 4 and 5 did not beat epoch 3
+    assert all(torch.equal(final[k], seen[3][k]) for k in final)
+    history, got, seen, final = scripted_choice([1.0, 2.0, 3.0], epochs=2, patience=None)
+    assert all(torch.equal(final[k], seen[0][k]) for k in final)  # no epoch beats the untrained weights: they stay
+    with pytest.raises(ValueError, match="patience must be at least 1"):
+        scripted_choice([1.0], epochs=1, patience=0)
+
+
+def test_train_choosing_epoch_on_a_real_validation_score() -> None:
+    """Scored by the mean squared error on held-out steps of another regression (a shifted target), the
+    kept weights are those of the lowest-error epoch, recomputed here from the weights ``on_epoch`` saw."""
+    data, _ = regression_data(64)
+    held_out, y = regression_data(32)
+    target = 0.5 * y  # half the training target: the weights pass its optimum on their way to the training fit
+    value = MinEnsembleValue(nn.Linear(3, 1), num_members=1, in_keys=("observation",), seed=0)
+
+    def error(state: dict) -> float:
+        weight, bias = state["members.0.weight"], state["members.0.bias"]
+        return float(((held_out["observation"] @ weight[0] + bias - target) ** 2).mean())
+
+    seen = [copy.deepcopy(value.state_dict())]
+    _, got = train_choosing_epoch(
+        MCValueLoss(value), data, OfflineTraining(epochs=8, batch_size=16, lr=2e-1), module=value,
+        score=lambda: error(value.state_dict()), seed=0, on_epoch=lambda e, m: seen.append(copy.deepcopy(value.state_dict())),
+        progress=False)
+    expected = [error(state) for state in seen]
+    assert got == pytest.approx(expected, rel=1e-6)
+    best = min(range(len(expected)), key=expected.__getitem__)
+    assert 0 < best < 8  # an interior epoch: it is neither untrained nor the last
+    assert all(torch.equal(value.state_dict()[k], seen[best][k]) for k in seen[best])
 
 
 def test_batches_per_epoch_drops_a_single_trailing_step() -> None:
