@@ -188,21 +188,29 @@ def read_episodes(path: Path, settings: ReadSettings, gamma: float, *, progress:
     return episodes, report
 
 
-def held_out_count(num_episodes: int, test_fraction: float, log: LogFile, settings: ReadSettings) -> int:
-    """How many of a log's last episodes are held out: ``test_fraction`` of them (rounded half up), at least one.
+def split_counts(num_episodes: int, validation_fraction: float, test_fraction: float, log: LogFile,
+                 settings: ReadSettings) -> tuple[int, int]:
+    """How many of a log's episodes validate and how many test, in its order: train (the earliest),
+    validation (the next), test (the last). Each count is its fraction of the episodes rounded half up,
+    at least one, and at most what leaves one episode to each earlier split (test first).
 
     Raises:
-        OpereError: fewer than two whole episodes (one to train on, one to hold out).
+        OpereError: fewer than three whole episodes (one to train on, one to validate, one to test).
     """
-    if num_episodes < 2:
+    if num_episodes < 3:
         seconds = settings.episode_steps / settings.rate_hz
         raise OpereError(
             f"{num_episodes} whole episode{'' if num_episodes == 1 else 's'} of {settings.episode_steps} steps "
             f"({seconds:g} s of log each); "
-            "at least 2 are needed to train on one and hold one out (lower --episode-steps)",
+            "at least 3 are needed to train on one, validate on one and test on one (lower --episode-steps)",
             log.path,
         )
-    return min(num_episodes - 1, max(1, math.floor(test_fraction * num_episodes + 0.5)))
+
+    def share(fraction: float, most: int) -> int:
+        return min(most, max(1, math.floor(fraction * num_episodes + 0.5)))
+
+    test = share(test_fraction, num_episodes - 2)
+    return share(validation_fraction, num_episodes - 1 - test), test
 
 
 # ---------------------------------------------------------------------------
@@ -373,40 +381,57 @@ def method_scores(entry: dict) -> dict[str, dict]:
 
 
 def results_markdown(results: dict) -> str:
-    """The results table: NRMSE and R² of the baselines and of Ours w/o and w/ TD, per log and overall
-    (bold: the lowest NRMSE of the row)."""
+    """The results table: NRMSE and R² of the baselines and of Ours w/o and w/ TD on the test episodes,
+    per log and overall (bold: the lowest NRMSE of the row); the claims; each seed's choices on validation."""
     config = results["config"]
     lines = [
         "# Real logs: value prediction against Monte-Carlo returns",
         "",
         f"State: {', '.join(results['state_keys'])}; Ours: the mean over {config['seeds']} training seeds; "
-        f"episodes of {config['episode_steps']} steps "
-        f"at {config['rate_hz']:g} Hz, the last {config['test_fraction']:g} of each log held out; "
+        f"episodes of {config['episode_steps']} steps at {config['rate_hz']:g} Hz; each log in its order: "
+        f"training episodes, then {config['validation_fraction']:g} of them for validation (the epoch and the "
+        f"TD learning rate), then the last {config['test_fraction']:g} for the test scored here. "
         "NRMSE normalised by the range of the MC returns. Baselines without images, fitted on the same "
         "training episodes: Time-only, the mean training return at the same step; Coverage-only, a ridge "
         "regression on the step, coverage counts and frontier count.",
         "",
-        "| log | train episodes | test episodes | test steps | " + " | ".join(f"{m} NRMSE / R²" for m in METHODS) + " |",
-        "|---|---:|---:|---:|" + "---:|" * len(METHODS),
+        "| log | train episodes | validation episodes | test episodes | test steps | "
+        + " | ".join(f"{m} NRMSE / R²" for m in METHODS) + " |",
+        "|---|---:|---:|---:|---:|" + "---:|" * len(METHODS),
     ]
     rows = [(name, entry) for name, entry in results["logs"].items()] + [("**overall**", results["overall"])]
     for name, entry in rows:
         methods = method_scores(entry)
         errors = [s["nrmse"] for s in methods.values() if s["nrmse"] is not None]
         cells = [_cell(s, s["nrmse"] is not None and s["nrmse"] == min(errors)) for s in methods.values()]
+        episodes = entry["episodes"]
         lines.append(
-            f"| {name} | {entry['episodes']['train']} | {entry['episodes']['test']} | {entry['steps']['test']} | "
+            f"| {name} | {episodes['train']} | {episodes['validation']} | {episodes['test']} | {entry['steps']['test']} | "
             + " | ".join(cells) + " |"
         )
     logs = {**results["logs"], "overall": results["overall"]}
     lines += [
         "",
         "Claims: the paired NRMSE difference (claimed better − other; < 0: the claim's way), mean over seeds "
-        "[95 % bootstrap interval: seeds, then held-out episodes].",
+        "[95 % bootstrap interval: seeds, then test episodes].",
         "",
         "| claim | " + " | ".join(logs) + " |",
         "|---|" + "---|" * len(logs),
         *(f"| {claim} | " + " | ".join(_claim_cell(entry["claims"][claim]) for entry in logs.values()) + " |" for claim in CLAIMS),
+    ]
+    tuning = results["tuning"]
+    names = list(tuning["per_seed"][0]["validation_nrmse_by_td_lr"])
+    lines += [
+        "",
+        f"Chosen on the validation episodes (all logs together), per seed: the epoch (0 = the time baseline alone, "
+        f"of {config['epochs']}) with the lowest NRMSE, then TD(0) at a learning rate only where it lowers the "
+        f"NRMSE by {100 * tuning['min_gain']:g} % or more and the RMSE of no log's validation steps rises.",
+        "",
+        "| seed | epoch | validation NRMSE by epoch | TD lr | " + " | ".join(f"validation NRMSE, TD {n}" for n in names) + " |",
+        "|---:|---:|---|---:|" + "---:|" * len(names),
+        *(f"| {t['seed']} | {t['epoch']} | {', '.join(f'{v:.3f}' for v in t['validation_nrmse_by_epoch'])} | "
+          f"{t['td_lr']:g} | " + " | ".join(f"{t['validation_nrmse_by_td_lr'][n]:.4f}" for n in names) + " |"
+          for t in tuning["per_seed"]),
     ]
     fit = results["baseline_fit"][COVERAGE_ONLY]
     lines += ["", f"Coverage-only: features {', '.join(fit['features'])} (standardised, with squares and products); "
