@@ -44,14 +44,16 @@ then the test episodes: "holds" / "does not hold" where it excludes 0, else "can
 with one seed). The figures, the annotated logs, ``predictions.csv`` and ``value_offline.pt`` are
 the first seed's.
 
-The defaults fit the four radish logs into about 6 minutes a seed on a 2-core CPU:
+The defaults fit the four radish logs into about 5.5 minutes a seed on a shared 2-core CPU
+(17 minutes for the 3 seeds: a third of it training, two thirds TD(0) over the validation episodes at each rate):
 32-pixel map images, one torch thread (on a shared 2-core machine a second
 thread made training many times slower, not faster). After every epoch the
 BatchNorm statistics are recomputed over the training steps before the
 validation score: MobileNetV3's slow running averages otherwise leave the
-eval-mode predictions nearly constant. The TD rates stop at 1e-4: beyond it,
-one Adam step per transition with gamma = 1 made the adapted values drift up
-through each episode.
+eval-mode predictions nearly constant. The TD rates stop at 1e-4: at that rate
+one Adam step per transition with gamma = 1 already made the adapted values
+drift up through each episode (and validation keeps no TD where it does). Each
+rate costs a TD(0) pass over the validation episodes per seed.
 
 Writes to ``--out`` (default ``outputs/real_logs/<date-time>``; built in a
 temporary folder beside it and moved into place when complete):
