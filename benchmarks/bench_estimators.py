@@ -59,7 +59,7 @@ from opere_mc_td_utils import (  # noqa: E402
     budget, fqe_baseline_induction, fqe_sweeps, make_models, target_scale, train_fqe, train_mc,
 )
 
-from machine import describe_machine  # noqa: E402
+from machine import describe_machine, write_json  # noqa: E402
 
 CONFIG = ROOT / "recipes" / "opere_mc_td.yaml"
 CANDIDATES = 8
@@ -156,10 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                        "sweeps": fqe_sweeps(fqe_loss, train, None)},
         "fqe_over_ours": round(fqe / ours, 3),
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    print(json.dumps(result, indent=2))
+    write_json(result, args.out)
     return 0
 
 

@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from machine import describe_machine
+from machine import describe_machine, write_json
 
 DEFAULT_LOG = Path(__file__).resolve().parents[2] / "shared" / "data" / "radish" / "intel.clf.bz2"
 
@@ -123,10 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as work:
             runs.append(run_once(args.log, Path(work)))
     result = {"benchmark": "ingest", "log": str(args.log), "machine": describe_machine(), "repeat": args.repeat, **summarise(runs), "runs": runs}
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    print(json.dumps(result, indent=2))
+    write_json(result, args.out)
     return 0
 
 

@@ -73,7 +73,7 @@ from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue, set_output_s
 from opere_rl.objectives import MCValueLoss  # noqa: E402
 from opere_rl.training import OfflineTraining, train_offline  # noqa: E402
 
-from machine import describe_machine  # noqa: E402
+from machine import describe_machine, write_json  # noqa: E402
 
 GB = 10**9
 IMAGE_KEYS = (keys.PIXELS, keys.MAP_IMAGE)
@@ -267,10 +267,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"+ precise BN {result['precise_bn_seconds']:.0f} s; total {result['seconds']:.0f} s"
     )
     print(json.dumps(result, indent=2))
-    if args.out:
-        tmp = args.out.with_name(f".{args.out.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        os.replace(tmp, args.out)
+    write_json(result, args.out)
     return result
 
 

@@ -43,7 +43,6 @@ Prints a summary and writes JSON (``--out``) with the machine description
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -60,7 +59,7 @@ from opere_rl.modules import DualEncoderValueNet, MinEnsembleValue  # noqa: E402
 from opere_rl.objectives import MCValueLoss  # noqa: E402
 from opere_rl.online import OnlineTDAdapter  # noqa: E402
 
-from machine import describe_machine  # noqa: E402
+from machine import describe_machine, write_json  # noqa: E402
 
 DEFAULT_THREADS = torch.get_num_threads()
 
@@ -471,10 +470,7 @@ def main(argv: list[str] | None = None) -> dict:
     result["seconds"] = time.perf_counter() - t0
     machine_info = result["machine"]
     print(f"done in {result['seconds']:.0f} s; load average {machine_info['load_average_1min']} -> {machine_info['load_average_1min_at_end']}")
-    if args.out:
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(args.out)
+    write_json(result, args.out)
     return result
 
 

@@ -1,10 +1,14 @@
-"""What a benchmark ran on: one description shared by every benchmark's JSON."""
+"""What a benchmark ran on, and where its JSON goes: the machine description and the write every benchmark shares."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+from pathlib import Path
 from typing import Any
+
+from opere_rl.atomic import write_atomic
 
 
 def describe_machine(**extra: Any) -> dict[str, Any]:
@@ -23,3 +27,9 @@ def describe_machine(**extra: Any) -> dict[str, Any]:
         "load_average_1min": os.getloadavg()[0],
         **extra,
     }
+
+
+def write_json(result: dict[str, Any], out: Path | None) -> None:
+    """``result`` as indented JSON into ``out`` (nothing without one), through a temporary file moved into place."""
+    if out is not None:
+        write_atomic(out, json.dumps(result, indent=2) + "\n")

@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from machine import describe_machine
+from machine import describe_machine, write_json
 
 HERE = Path(__file__).resolve().parent
 #: name -> (script, arguments for a full run, arguments for --quick)
@@ -63,11 +63,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"run_all: {name} ...", file=sys.stderr, flush=True)
             report["benchmarks"][name] = run_benchmark(script, quick if args.quick else full, Path(work))
     report["load_average_1min_at_end"] = os.getloadavg()[0]
-    text = json.dumps(report, indent=2)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(text + "\n")
-    os.replace(tmp, args.out)
-    print(text)
+    write_json(report, args.out)
+    print(json.dumps(report, indent=2))
     return 0
 
 
