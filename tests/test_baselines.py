@@ -239,22 +239,29 @@ def one_hot_steps(name: str, n_episodes: int, seed: int) -> tuple[TensorDict, Te
     return data, steps
 
 
-@pytest.mark.parametrize("variant", ["bestdice", "dualdice"])
-def test_dice_loss_converges_on_a_tiny_mdp(variant: str) -> None:
-    name = "bandit"
-    mdp, target = MDPS[name], POLICIES[name][1]
-    data, steps = one_hot_steps(name, 2000, seed=0)
+def trained_linear_dice(steps: TensorDict, gamma: float, **settings) -> tuple[DICELoss, TensorDictModule, TensorDict]:
+    """DICELoss (``settings``) with linear ν and ζ over the one-hot observations, 1000 SGD steps on all of
+    ``steps`` (Adam circles this bilinear saddle point): the loss, ν and the last step's output."""
     torch.manual_seed(0)
-    features = steps["observation"].shape[-1]
-    nu = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["nu"])
-    zeta = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["zeta"])
-    loss = DICELoss(nu, zeta, gamma=mdp.gamma, **DICE_VARIANTS[variant])
-    optimiser = torch.optim.SGD(loss.parameters(), lr=0.1)  # Adam circles this bilinear saddle point
+    features, actions = steps["observation"].shape[-1], steps["target", "action_probs"].shape[-1]
+    nu = TensorDictModule(nn.Linear(features, actions), in_keys=["observation"], out_keys=["nu"])
+    zeta = TensorDictModule(nn.Linear(features, actions), in_keys=["observation"], out_keys=["zeta"])
+    loss = DICELoss(nu, zeta, gamma=gamma, **settings)
+    optimiser = torch.optim.SGD(loss.parameters(), lr=0.1)
     for _ in range(1000):
         out = loss(steps)
         optimiser.zero_grad()
         (out["loss_nu"] + out["loss_zeta"] + out["loss_lambda"]).backward()
         optimiser.step()
+    return loss, nu, out
+
+
+@pytest.mark.parametrize("variant", ["bestdice", "dualdice"])
+def test_dice_loss_converges_on_a_tiny_mdp(variant: str) -> None:
+    name = "bandit"
+    mdp, target = MDPS[name], POLICIES[name][1]
+    data, steps = one_hot_steps(name, 2000, seed=0)
+    loss, _, out = trained_linear_dice(steps, mdp.gamma, **DICE_VARIANTS[variant])
     # the saddle point on the data: ζ(a) = π(a) / μ̂(a) for a one-step bandit, μ̂ the logged action frequencies
     frequencies = torch.bincount(steps["action"], minlength=3).float() / len(steps)
     ratio = torch.as_tensor(target[0], dtype=torch.float32) / frequencies
@@ -272,17 +279,7 @@ def test_primal_dice_nu_is_q_pi_on_a_bandit() -> None:
     name = "bandit"
     mdp, target = MDPS[name], POLICIES[name][1]
     _, steps = one_hot_steps(name, 2000, seed=0)
-    torch.manual_seed(0)
-    features = steps["observation"].shape[-1]
-    nu = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["nu"])
-    zeta = TensorDictModule(nn.Linear(features, 3), in_keys=["observation"], out_keys=["zeta"])
-    loss = DICELoss(nu, zeta, gamma=mdp.gamma, first_step_share=1.0, **DICE_VARIANTS["primal"])
-    optimiser = torch.optim.SGD(loss.parameters(), lr=0.1)
-    for _ in range(1000):
-        out = loss(steps)
-        optimiser.zero_grad()
-        (out["loss_nu"] + out["loss_zeta"] + out["loss_lambda"]).backward()
-        optimiser.step()
+    loss, nu, _ = trained_linear_dice(steps, mdp.gamma, first_step_share=1.0, **DICE_VARIANTS["primal"])
     actions, rewards = steps["action"], steps["next", "reward"][:, 0]
     means = torch.stack([rewards[actions == a].mean() for a in range(3)])
     with torch.no_grad():
