@@ -5,6 +5,7 @@ protocol, the default: tests/test_recipe_site.py)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -32,12 +33,17 @@ ABLATIONS = ["w/o TD", "w/ TD", "single network", "Time-only", "Coverage-only"]
 LOOP = ["lidar", "camera", "lidar_auc", "camera_auc", "lidar_time_to_70", "goal_switches", "stalls", "reversals", "revisits"]
 
 
-def run_recipe(output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+def run_opere_mc_td(config: list[str], output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    """recipes/opere_mc_td.py with the overrides ``config`` then ``overrides``, writing to ``output_dir``, on one
+    torch thread; its output captured."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run(
-        [sys.executable, str(RECIPE), *TINY, f"output_dir={output_dir}", *overrides],
+        [sys.executable, str(RECIPE), *config, f"output_dir={output_dir}", *overrides],
         capture_output=True, text=True, env=env, cwd=ROOT, timeout=900,
     )
+
+
+run_recipe = functools.partial(run_opere_mc_td, TINY)
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,8 @@ training or any choice (a second run with another test set makes every choice th
 
 from __future__ import annotations
 
+import functools
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +16,8 @@ from opere_rl import keys
 from opere_rl.data import load_dataset
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.envs.sites import mission_reset_seeds, site_seed
+from tests.test_recipe_opere import run_opere_mc_td
 
-ROOT = Path(__file__).resolve().parents[1]
-RECIPE = ROOT / "recipes" / "opere_mc_td.py"
 TINY = [
     "envs=[cave]", "num_seeds=2", "threads=1", "progress=false", "site.budget=8", "site.behaviour_missions=3",
     "site.validation_missions=2", "site.test_missions=2", "site.closed_loop_missions=2", "data.gamma=0.9",
@@ -31,10 +28,7 @@ METHODS = ["IS", "FQE", "DICE", "Ours", "Time-only", "Coverage-only", "Pose"]
 PLANNERS = ["Frontier", "Nearest-frontier", "IS", "FQE", "DICE", "Ours"]
 
 
-def run_recipe(output_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, str(RECIPE), *TINY, f"output_dir={output_dir}", *overrides],
-                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+run_recipe = functools.partial(run_opere_mc_td, TINY)
 
 
 @pytest.fixture(scope="module")
