@@ -11,6 +11,7 @@ evaluation needs.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import time
@@ -518,9 +519,7 @@ def train_fqe(loss: FQELoss, data: TensorDictBase, training: OfflineTraining, se
         fit_output_units(loss.q_network, data)
         baseline.values.zero_()  # units only: b comes from the backups
     n_sweeps = fqe_sweeps(loss, data, sweeps)
-    budget = OfflineTraining(epochs=training.epochs if epochs is None else int(epochs), batch_size=training.batch_size,
-                             lr=training.lr, weight_decay=training.weight_decay, max_grad_norm=training.max_grad_norm,
-                             precise_bn=training.precise_bn, precise_bn_batch_size=training.precise_bn_batch_size)
+    budget = training if epochs is None else dataclasses.replace(training, epochs=int(epochs))
 
     def copy() -> None:
         if baseline is not None:
@@ -613,8 +612,7 @@ def train_dice(loss: DICELoss, data: TensorDictBase, training: OfflineTraining, 
             "DICE with gamma = 1 needs steps that end, and none does (nothing terminated, no time_left reaching 0): "
             "add the time left (opere_rl.data.with_time_left) or terminate the episodes, or use gamma < 1", "data",
         )
-    step = data.get(keys.STEP)[:]
-    loss.first_step_share = float((step == 0).double().mean())
+    loss.fit_first_step_share(data)
     if keys.TIME_LEFT in loss.nu_network.in_keys:
         fit_output_units(loss.nu_network, data)
         level = 1.0 / float(ends.double().mean()) if loss.gamma >= 1.0 else 1.0 / (1.0 - loss.gamma)

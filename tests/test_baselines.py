@@ -364,6 +364,8 @@ def test_dice_loss_terms_by_hand() -> None:
     later = steps[steps["step"] > 0]
     with torch.no_grad():
         torch.testing.assert_close(weighted(later)["loss_nu"], (z * residual)[steps["step"] > 0].mean())  # a batch without one
+    firsts = int((steps["step"] == 0).sum())  # fitted from a dataset: its first steps over its steps
+    assert DICELoss(nu, zeta, gamma=0.9).fit_first_step_share(steps) == pytest.approx(firsts / len(steps))
     with pytest.raises(ValueError, match="first_step_share"):
         DICELoss(nu, zeta, gamma=0.9, first_step_share=0.0)
     # the primal variant: α_Q E[ν²] / 2 on ν, no ζ regulariser, no λ in the residual

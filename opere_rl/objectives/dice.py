@@ -169,6 +169,12 @@ class DICELoss(InKeysFromTensorKeys, LossModule):
     def _nu(self, tensordict: TensorDictBase) -> torch.Tensor:
         return run_functional(self.nu_network, self.nu_network_params, tensordict).get(self.tensor_keys.nu)
 
+    def fit_first_step_share(self, data: TensorDictBase) -> float:
+        """Set ``first_step_share`` to the share of ``data``'s steps (the whole dataset, [N]) whose ``step`` is 0,
+        and return it."""
+        self.first_step_share = float((data.get(self.tensor_keys.step)[:] == 0).double().mean())
+        return self.first_step_share
+
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Σ_a π(a|s) ν(s, a) ``[..., 1]``: V^π(s) where ν is Q^π (α_R = 1 and a vanishing ζ regulariser); else only a proxy."""
         k = self.tensor_keys

@@ -143,8 +143,8 @@ def dice_estimator(
     with seeded(seed):
         nu = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=[OBSERVATION], out_keys=[DICE_NU])
         zeta = TensorDictModule(_mlp(features, n_actions, training.hidden), in_keys=[OBSERVATION], out_keys=[DICE_ZETA])
-    share = float((steps.get(STEP) == 0).double().mean())  # the initial term unbiased for any batch (DICELoss)
-    loss = DICELoss(nu, zeta, gamma=gamma, first_step_share=share, **DICE_VARIANTS[method])
+    loss = DICELoss(nu, zeta, gamma=gamma, **DICE_VARIANTS[method])
+    loss.fit_first_step_share(steps)  # the initial term unbiased for any batch
     _train(loss, steps, training, torch.Generator().manual_seed(seed), lambda: None)
     with torch.no_grad():
         correction = loss.correction(steps).squeeze(-1).double()
