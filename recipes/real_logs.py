@@ -211,7 +211,7 @@ def load_logs(config: Config, logs: Sequence[LogFile], sources: Path, progress: 
         train = len(episodes) - validation - test
         loaded.append(LogData(log, mcap, episodes[:train], episodes[train:-test], episodes[-test:], report,
                               time.perf_counter() - start))
-    truth = mc_truth([e for d in loaded for e in d.validation])
+    truth = mc_truth(validation_episodes(loaded))
     if not truth.max() > truth.min():
         raise OpereError("every validation step has the same MC return: there is nothing to choose the epoch "
                          "and the TD learning rate on (use longer logs or a larger --validation-fraction)")
