@@ -215,3 +215,32 @@ def test_clip_ppo_critic_gets_gradients() -> None:
     for member in critic.members:
         assert all(p.grad is not None for p in member.parameters())
     assert sum(p.grad.abs().sum() for p in critic.parameters()) > 0
+
+
+class CountingTrain(nn.Linear):
+    """A submodule whose own ``train()`` does more than set the flag (counts its calls)."""
+
+    calls = 0
+
+    def train(self, mode: bool = True) -> CountingTrain:
+        type(self).calls += 1
+        return super().train(mode)
+
+
+def test_eval_mode_switches_every_submodule_off_and_restores_each_ones_mode() -> None:
+    """Inside: every submodule in eval mode. After: each back to its own mode (a mix of train and eval), on the
+    plain path (only the training ones switched) and where a submodule overrides ``train()`` (which then runs)."""
+    for override in (False, True):
+        CountingTrain.calls = 0
+        net = nn.Sequential(nn.Linear(2, 2), nn.Sequential(nn.BatchNorm1d(2), CountingTrain(2, 1) if override else nn.Linear(2, 1)))
+        net[1][0].eval()
+        before = [m.training for m in net.modules()]
+        assert before == [True, True, True, False, True]
+        with eval_mode(net) as inside:
+            assert inside is net and not any(m.training for m in net.modules())
+        assert [m.training for m in net.modules()] == before
+        assert CountingTrain.calls == (1 if override else 0)  # net.eval() ran the override once
+        net.eval()
+        with eval_mode(net):
+            assert not any(m.training for m in net.modules())
+        assert not any(m.training for m in net.modules())

@@ -346,7 +346,7 @@ def test_windowed_td_lambda_carries_the_final_reward_back_in_one_pass_where_td0_
 
 def test_windowed_adapter_runs_the_default_ensemble_and_checks_its_arguments(default_offline: MinEnsembleValue) -> None:
     adapter = OnlineTDAdapter(default_offline, lr=1e-3, window=4, lmbda=0.9)
-    assert not adapter.fused and adapter.window_loss is not None
+    assert adapter.fused and adapter.window_loss is not None
     before = snapshot(adapter.module)
     predictions = adapter.run([camera_transition(i) for i in range(6)], progress=False)
     assert predictions.shape == (6,) and torch.isfinite(predictions).all() and adapter.skipped == 0
@@ -357,8 +357,43 @@ def test_windowed_adapter_runs_the_default_ensemble_and_checks_its_arguments(def
         OnlineTDAdapter(default_offline, window=0)
     with pytest.raises(ValueError, match="lmbda needs window"):
         OnlineTDAdapter(default_offline, lmbda=0.5)
-    with pytest.raises(ValueError, match="fused=True needs window=1"):
-        OnlineTDAdapter(default_offline, window=2, fused=True)
+    with pytest.raises(ValueError, match="fused=True needs train_mode=False"):
+        OnlineTDAdapter(default_offline, window=2, fused=True, train_mode=True)
+
+
+def chained_camera_stream(length: int, break_at: int) -> list[TensorDict]:
+    """``length`` transitions of the default inputs whose s' is the next step's s, except into step ``break_at``
+    (a jump: its s is a fresh image pair, as where a stream crosses from one episode into the next)."""
+    steps = [camera_transition(i) for i in range(length)]
+    for i in range(1, length):
+        if i != break_at:
+            for key in ("pixels", "map_image"):
+                steps[i][key] = steps[i - 1]["next", key].clone()
+    return steps
+
+
+@pytest.mark.parametrize("updates_per_step", [1, 2])
+def test_fused_window_matches_unfused_on_the_default_ensemble(default_offline: MinEnsembleValue, updates_per_step: int) -> None:
+    """TD(λ) over a window of 4 on the real default MobileNetV3 ensemble: one pass over the window's states and its
+    last s' (next values read from the rows after) serves the same predictions and member values and ends at the
+    same weights as the unfused prediction + V(s) + no-grad V(s') passes; windows holding the jump take the
+    unfused path, all others the fused one."""
+    kwargs = dict(lr=1e-3, window=4, lmbda=0.9, updates_per_step=updates_per_step, optimizer_kwargs={"foreach": False})
+    fused = OnlineTDAdapter(default_offline, fused=True, **kwargs)
+    unfused = OnlineTDAdapter(default_offline, fused=False, **kwargs)
+    passes = []
+    chain_values = fused._chain_values
+    fused._chain_values = lambda steps: passes.append(steps.shape[0]) or chain_values(steps)
+    for step in chained_camera_stream(7, break_at=4):
+        torch.testing.assert_close(fused.step(step), unfused.step(step), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(fused.last_members, unfused.last_members, rtol=1e-4, atol=1e-5)
+    for a, b in zip(fused.module.state_dict().values(), unfused.module.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    assert not all(torch.equal(a, b) for a, b in zip(fused.module.state_dict().values(), default_offline.state_dict().values()))
+    # steps 0-3 learn from the windows [0], [0 1], [0 1 2], [0 1 2 3]: fused; steps 4-6 from [1 2 3 4], [2 3 4 5],
+    # [3 4 5 6], each holding the jump into 4: unfused
+    assert passes == [n for n in (1, 2, 3, 4) for _ in range(updates_per_step)]
+    assert fused.skipped == unfused.skipped == 0 and fused.rollbacks == unfused.rollbacks == 0
 
 
 def test_predict_episode_is_reset_then_step_by_step_and_calls_back_before_each_step() -> None:
@@ -382,18 +417,26 @@ def test_predict_episode_is_reset_then_step_by_step_and_calls_back_before_each_s
 
 
 class RecordedTargets:
-    """Wraps a TD(λ) loss: records the observations [T, S] and per-member λ-returns [T, E, 1] of each window it is given."""
+    """Wraps a TD(λ) loss: records the observations [T, S] and per-member λ-returns [T, E, 1] of each window whose
+    targets it is asked for (by the loss's forward on the unfused path, directly on the fused one)."""
 
     def __init__(self, loss):
         self.loss, self.windows = loss, []
+        self.loss_function = loss.loss_function
+
+    def targets(self, window: TensorDict, next_values: torch.Tensor | None = None) -> torch.Tensor:
+        targets = self.loss.targets(window, next_values)
+        self.windows.append((window["observation"].clone(), targets))
+        return targets
 
     def __call__(self, window: TensorDict) -> TensorDict:
-        self.windows.append((window["observation"].clone(), self.loss.targets(window)))
+        self.targets(window)
         return self.loss(window)
 
 
+@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("glitch", ["nan_next_state", "nan_reward"])
-def test_td_lambda_window_restarts_after_a_skipped_step(glitch: str) -> None:
+def test_td_lambda_window_restarts_after_a_skipped_step(glitch: str, fused: bool) -> None:
     """A 6-step chain, window 3, λ = 0.5, γ = 0.9; step 2 is skipped (a NaN next state: the guard does not learn from
     it; a NaN reward: its loss is not finite). Steps 3 and 4 then update on windows [3] and [3, 4] only, never on a
     window joining steps 1 and 3; the λ-returns of [3, 4] equal the hand recursion on the member values read from θ'
@@ -403,7 +446,7 @@ def test_td_lambda_window_restarts_after_a_skipped_step(glitch: str) -> None:
     with torch.no_grad():
         for e, member in enumerate(offline.members):
             member.weight.copy_(torch.linspace(0.1, 0.6, length) * (e + 1))  # V_e(state i) = (e + 1) · w_i
-    adapter = OnlineTDAdapter(offline, lr=0.01, gamma=gamma, window=3, lmbda=lmbda)
+    adapter = OnlineTDAdapter(offline, lr=0.01, gamma=gamma, window=3, lmbda=lmbda, fused=fused)
     adapter.window_loss = recorder = RecordedTargets(adapter.window_loss)
     steps = chain(length)
     for i, step in enumerate(steps):

@@ -28,14 +28,27 @@ from opere_rl.seeding import seeded
 
 @contextmanager
 def eval_mode(module: nn.Module) -> Iterator[nn.Module]:
-    """Put ``module`` (all submodules) in eval mode, restoring each submodule's own mode afterwards."""
-    modes = [(m, m.training) for m in module.modules()]
-    module.eval()
+    """Put ``module`` (all submodules) in eval mode, restoring each submodule's own mode afterwards.
+
+    Only the submodules in train mode are switched (and switched back), so a module already in eval
+    mode costs one walk over its submodules: ``module.eval()`` and the restore set the flag of every one
+    through ``nn.Module.__setattr__``, ~13 ms a call for a 2-member MobileNetV3 ensemble (832
+    submodules), more than its batch-1 forward pass. Where a submodule overrides ``train()``, that
+    override runs, as under ``module.eval()``.
+    """
+    training = [m for m in module.modules() if m.training]
+    if any(type(m).train is not nn.Module.train for m in training):
+        modes = [(m, m.training) for m in module.modules()]
+        module.eval()
+    else:
+        modes = [(m, True) for m in training]
+        for m in training:
+            m.training = False
     try:
         yield module
     finally:
-        for m, training in modes:
-            m.training = training
+        for m, mode in modes:
+            m.training = mode
 
 
 BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)

@@ -70,10 +70,14 @@ class OnlineTDAdapter:
         fused: compute V(s) (with gradient) and V(s') (the TD target, detached)
             in one forward pass of the stacked pair (s, s'), and take the
             returned prediction from that same pass (it is V(s) under θ' before
-            the update, in eval mode). Equivalent to the unfused path (three
-            forward passes: prediction, target under ``no_grad``, V(s)) up to
-            float rounding, because in eval mode every sample of a batch is
-            computed independently; about 2x faster for one transition.
+            the update, in eval mode). With ``window`` > 1, one pass over the
+            window's states s_0 … s_{T-1} and its last s'_{T-1}, the next values
+            being the values of the states after (s'_t is s_{t+1}; a window where
+            that does not hold on every input takes the unfused path). Equivalent
+            to the unfused path (prediction, targets under ``no_grad``, V(s):
+            2T + 1 states for a window of T, against T + 1) up to float rounding,
+            because in eval mode every sample of a batch is computed
+            independently; about 2x faster for one transition.
             ``None`` (default): fused when ``train_mode`` is ``False`` (in
             train mode BatchNorm would mix s and s' batch statistics, so the
             unfused path is used) and the loss's functional parameters are
@@ -126,7 +130,7 @@ class OnlineTDAdapter:
             "under load").
 
     Divergence guard: each step checks the member values of s (and s' on the
-    fused path) of θ' against the band (all finite and inside). Weights that
+    fused path; a window's newest s and s') of θ' against the band (all finite and inside). Weights that
     pass are kept as the last good ones; weights that fail are rolled back to
     the last good ones (Adam restarted), then to the offline ones if those
     fail too, counted in ``rollbacks``, and the step's prediction is computed
@@ -180,8 +184,6 @@ class OnlineTDAdapter:
             raise ValueError(f"window must be >= 1, got {window}")
         if lmbda and window == 1:
             raise ValueError("lmbda needs window > 1 (TD(λ) over one transition is TD(0))")
-        if fused and window > 1:
-            raise ValueError("fused=True needs window=1 (the fused pass is for one transition)")
         if trainable not in ("all", "head"):
             raise ValueError(f"trainable must be 'all' or 'head', got {trainable!r}")
         if not anchor >= 0:
@@ -204,9 +206,9 @@ class OnlineTDAdapter:
         self.updates_per_step = updates_per_step
         self.max_grad_norm = max_grad_norm
         self.optimizer_kwargs = dict(DEFAULT_ADAM_KWARGS if optimizer_kwargs is None else optimizer_kwargs)
-        fusable = not train_mode and window == 1 and self._loss_uses_module_parameters()
+        fusable = not train_mode and self._loss_uses_module_parameters()
         if fused and not fusable:
-            raise ValueError("fused=True needs a value module whose parameters the TD(0) loss uses as they are")
+            raise ValueError("fused=True needs a value module whose parameters the TD loss uses as they are")
         self.fused = fusable if fused is None else fused
         if trainable == "head":
             for name, param in self.module.named_parameters():
@@ -257,7 +259,8 @@ class OnlineTDAdapter:
         last good weights, else under the offline ones; with whether the weights used passed."""
         out = compute()
         if self._in_band(out[checked]):
-            self._good.save()
+            if self.lr:  # at lr 0 θ' stays at the offline weights, the last good ones already
+                self._good.save()
             return out, True
         self.rollbacks += 1
         for offline in (False, True):
@@ -290,38 +293,47 @@ class OnlineTDAdapter:
             out = self.module(tensordict.copy())
             return out.get(keys.value), member_values_of(out, keys.value, keys.value_members)
 
-    def _pair_values(self, transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """One forward pass of θ' (its current mode, with gradient) on the stacked (s, s') of a transition ``[1]``.
+    def _chained(self, steps: TensorDictBase) -> bool:
+        """Whether each step's s' of ``steps`` ``[T]`` is the next step's s on every value input."""
+        next_td = steps.get(NEXT)
+        return all(torch.equal(next_td.get(key)[:-1], steps.get(key)[1:]) for key in self.module.in_keys)
 
-        Returns the member values ``[2, E, 1]`` (row 0: s, row 1: s') and the
-        min-ensemble estimate of s ``[1, 1]`` (detached).
+    def _chain_values(self, steps: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One forward pass of θ' (its current mode, with gradient) on s_0 … s_{T-1} and s'_{T-1} of a chain
+        of steps ``[T]`` (:meth:`_chained`; one transition: the pair (s, s')).
+
+        Returns the member values ``[T + 1, E, 1]`` (row t: s_t, row T: s'_{T-1}), the
+        min-ensemble estimate of the newest s ``[1, 1]`` (detached) and the member values
+        of the newest s and s' ``[2, E, 1]`` (what the guard checks).
         """
-        next_td = transition.get(NEXT)
-        pair = TensorDict(batch_size=[2])
+        states = TensorDict(batch_size=[steps.shape[0] + 1])
         for key in self.module.in_keys:
-            pair.set(key, torch.cat([transition.get(key), next_td.get(key)]))
-        out = self.module(pair)
+            states.set(key, torch.cat([steps.get(key), steps.get(NEXT).get(key)[-1:]]))
+        out = self.module(states)
         keys = self.loss.tensor_keys
         members = member_values_of(out, keys.value, keys.value_members)
-        return members, out.get(keys.value)[:1].detach()
+        return members, out.get(keys.value)[-2:-1].detach(), members[-2:]
 
-    def _fused_loss(self, transition: TensorDictBase, members: torch.Tensor) -> torch.Tensor:
-        """The TD(0) loss of the transition from the fused pass's member values (V(s') detached)."""
-        targets = self.loss.targets(transition, next_values=members[1:])
-        # the loss's regression on one transition: mean over members (any batch reduction of one step is itself)
-        return distance_loss(members[:1], targets, self.loss.loss_function).mean()
+    def _fused_loss(self, steps: TensorDictBase, members: torch.Tensor) -> torch.Tensor:
+        """The TD loss of a chain of steps ``[T]`` from its fused pass's member values ``[T + 1, E, 1]``
+        (each V(s'_t) is row t + 1, detached)."""
+        loss = self.window_loss if self.window_loss is not None else self.loss
+        targets = loss.targets(steps, next_values=members[1:])
+        # the loss's regression: mean over members, then over the steps (no mask in a stream)
+        return distance_loss(members[:-1], targets, loss.loss_function).mean()
 
-    def _update(self, transition: TensorDictBase, members: torch.Tensor | None = None) -> bool:
-        """One optimiser step on the transition (or the window); False where skipped (non-finite loss or gradient)."""
+    def _update(self, steps: TensorDictBase, members: torch.Tensor | None = None) -> bool:
+        """One optimiser step on ``steps`` (the transition, or the window: :meth:`_steps_with`), from the fused
+        pass's ``members`` where given; False where skipped (non-finite loss or gradient)."""
         self._zero_grads()
-        if self.fused:
-            if members is None:
-                members, _ = self._pair_values(transition)
-            loss = self._fused_loss(transition, members)
-        elif self.window_loss is not None:  # TD(λ) over the latest transitions, the new one last
-            loss = self.window_loss(torch.cat(list(self._recent)))["loss_value"]
+        if members is None and self.fused and self._chained(steps):
+            members = self._chain_values(steps)[0]
+        if members is not None:
+            loss = self._fused_loss(steps, members)
+        elif self.window_loss is not None:
+            loss = self.window_loss(steps)["loss_value"]
         else:
-            loss = self.loss(transition)["loss_value"]
+            loss = self.loss(steps)["loss_value"]
         if self.anchor:
             loss = loss + self.anchor * sum((p - p0).pow(2).sum() for p, p0 in zip(self._optimised(), self._anchor_at))
         if torch.isfinite(loss):
@@ -366,6 +378,13 @@ class OnlineTDAdapter:
         with torch_threads(self.threads) if self.threads else nullcontext():
             return self._step(transition.reshape(1).to(self._device))
 
+    def _steps_with(self, transition: TensorDictBase) -> TensorDictBase:
+        """What an update on ``transition`` learns from: itself ``[1]``, or with ``window`` > 1 the latest
+        transitions of the stream ending with it ``[T ≤ window]``."""
+        if self.window_loss is None:
+            return transition
+        return torch.cat([*self._recent, transition][-self.window :])
+
     def _step(self, transition: TensorDictBase) -> torch.Tensor:
         finite_s, finite_next = self._finite_inputs(transition)
         if not finite_s:
@@ -374,30 +393,31 @@ class OnlineTDAdapter:
             self.last_members = self._last_good_members
             return self._fallback_prediction()
         updates = 0 if self.lr == 0 else self.updates_per_step  # an Adam step at lr 0 leaves θ' as it is
-        if not self.fused or updates < 1 or not finite_next:  # the guarded prediction, then any updates
+        steps = self._steps_with(transition) if updates and finite_next else None
+        if not self.fused or steps is None or not self._chained(steps):  # the guarded prediction, then any updates
             (prediction, members), good = self._guarded(lambda: self._predict(transition), checked=1)
             self.last_members = members.detach().reshape(-1)
-            if good and finite_next:
-                self._recent.append(transition)
-                for done in range(updates):
-                    if not self._update(transition):  # the weights did not change: the rest would repeat it
-                        self.skipped += updates - 1 - done
-                        self._recent.clear()
-                        break
-            else:
-                self.skipped += updates
-                self._recent.clear()
+            self._learn(transition, steps if good else None, updates)
             return self._served(prediction, good)
-        # θ' before the update: the prediction, and V(s') for the target
-        (members, prediction), good = self._guarded(lambda: self._pair_values(transition), checked=0)
-        self.last_members = members[0, :, 0].detach()
-        if good:
-            self._update(transition, members)
-            for _ in range(self.updates_per_step - 1):
-                self._update(transition)
-        else:
-            self.skipped += self.updates_per_step
+        # θ' before the update: the prediction, and the V(s') of the targets
+        (members, prediction, _), good = self._guarded(lambda: self._chain_values(steps), checked=2)
+        self.last_members = members[-2, :, 0].detach()
+        self._learn(transition, steps if good else None, updates, members)
         return self._served(prediction, good)
+
+    def _learn(self, transition: TensorDictBase, steps: TensorDictBase | None, updates: int, members: torch.Tensor | None = None) -> None:
+        """``updates`` updates on ``steps`` (the first from the fused pass's ``members`` where given), the
+        transition joining the window; ``steps`` ``None`` (not learnt from): all counted skipped, the window emptied."""
+        if steps is None:
+            self.skipped += updates
+            self._recent.clear()
+            return
+        self._recent.append(transition)
+        for done in range(updates):
+            if not self._update(steps, members if done == 0 else None):  # θ' did not change: the rest would repeat it
+                self.skipped += updates - 1 - done
+                self._recent.clear()
+                return
 
     def _served(self, prediction: torch.Tensor, good: bool) -> torch.Tensor:
         """The scalar prediction to return: as computed where the weights passed the guard, else clamped
