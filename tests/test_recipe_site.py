@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from opere_rl import keys
-from opere_rl.data import load_dataset
+from opere_rl.data import load_dataset, with_time_left
 from opere_rl.envs.simulate import episode_seed
 from opere_rl.envs.sites import mission_reset_seeds, site_seed
 from tests.test_recipe_opere import run_opere_mc_td
@@ -83,6 +83,18 @@ def test_missions_at_the_site_from_its_one_start(site_run: Path) -> None:
             assert len(lidar) == 9 and lidar[0] == loop["missions"][0]["Frontier"]["lidar"][0]
             reached = np.flatnonzero(lidar >= 0.7)
             assert mission["lidar_time_to_70"] == pytest.approx(0.5 * (reached[0] if reached.size else 8))
+
+
+def test_each_missions_next_state_is_its_following_state(site_run: Path) -> None:
+    """In every mission the value inputs under "next" of step t are step t + 1's own (pixels, map image, time left),
+    bit for bit: what lets the online adapter's TD(λ) window run as one pass over its states
+    (:meth:`~opere_rl.online.OnlineTDAdapter._chained`)."""
+    inputs = (keys.PIXELS, keys.MAP_IMAGE, keys.TIME_LEFT)
+    for split in ("train", "validation", "test"):
+        for episode in missions(site_run / "runs" / "cave" / "seed_0" / f"{split}_site"):
+            episode = with_time_left(episode, 8)  # as the recipe loads it, at the tiny budget
+            for key in inputs:
+                assert torch.equal(episode.get((keys.NEXT, key))[:-1], episode.get(key)[1:]), (split, key)
 
 
 def test_no_test_mission_reaches_training_or_any_choice(site_run: Path, tmp_path: Path) -> None:
