@@ -12,10 +12,11 @@ import torch
 
 from opere_rl import keys
 from opere_rl.envs.exploration import ExplorationEnv
-from opere_rl.envs.policies import FrontierPolicy, NearestFrontierPolicy
+from opere_rl.envs.policies import FrontierPolicy, NearestFrontierPolicy, TargetPolicy
 from opere_rl.envs.render import render_camera
 from opere_rl.envs.rollout import candidate_policy, run_episode
 from opere_rl.envs.sensors import simulate_scan
+from opere_rl.envs.sites import site_env
 from opere_rl.envs.worlds import World
 from opere_rl.io import read_trajectory
 from opere_rl.io.mcap import McapSensorWriter
@@ -126,6 +127,26 @@ def test_a_snapshot_replays_identically(env):
         assert reward == expected_reward
         for key in expected:
             np.testing.assert_array_equal(observation[key], expected[key])
+
+
+def test_without_images_a_site_mission_has_the_same_dynamics_rewards_and_candidates():
+    """What ground-truth rollouts rely on: a mission with ``images`` off, run to its end, is the drawn one less its
+    two images, step for step (the same sampled actions, rewards, candidates, coverage and info)."""
+    drawn, blind = (site_env("room", 0, camera_size=32, map_size=32) for _ in range(2))
+    policy, rngs = TargetPolicy(), (np.random.default_rng(5), np.random.default_rng(5))
+    (seen, _), (bare, _) = drawn.reset(seed=11), blind.reset(seed=11)
+    blind.images = False
+    ended, steps = False, 0
+    while not ended:
+        drawn_step, blind_step = drawn.step(policy(seen, rngs[0])), blind.step(policy(bare, rngs[1]))
+        (seen, *outcome), (bare, *same) = drawn_step, blind_step
+        assert outcome == same
+        assert set(seen) - set(bare) == {keys.PIXELS, keys.MAP_IMAGE} and set(bare) <= set(seen)
+        for key in bare:
+            np.testing.assert_array_equal(bare[key], seen[key])
+        ended, steps = outcome[1] or outcome[2], steps + 1
+    assert steps == drawn.max_steps or not seen[keys.CANDIDATE_MASK].any()
+    assert [type(m).__name__ for m in blind.messages] == [type(m).__name__ for m in drawn.messages if type(m).__name__ != "CameraFrame"]
 
 
 def test_an_episode_read_back_from_mcap_equals_the_env_trajectory(env, tmp_path):

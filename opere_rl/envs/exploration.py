@@ -73,6 +73,12 @@ class ExplorationEnv(gym.Env):
     ``progress_timeouts``, ``blacklisted`` and, by reason, ``blacklisted_reached``,
     ``blacklisted_cannot_get_nearer``, ``blacklisted_no_progress``, ``blacklisted_stalled``.
 
+    Setting :attr:`images` False makes later steps skip drawing ``pixels`` and
+    ``map_image`` (and casting the camera's rays): the same dynamics, rewards,
+    candidates and coverage, for rollouts that read nothing else (ground
+    truth, :mod:`opere_rl.envs.ground_truth`); the observations then lack the
+    two images that ``observation_space`` names.
+
     The goal guards of a frontier explorer hold: a goal reached, not got
     nearer to within a progress timeout, or found unreachable is blacklisted
     for the episode and never offered again, nor is a viewpoint where the
@@ -124,6 +130,7 @@ class ExplorationEnv(gym.Env):
         self.step_dt_s, self.speed_mps = step_dt_s, speed_mps
         self.num_objects, self.max_steps, self.robot_radius_m = num_objects, max_steps, robot_radius_m
         self.random_start = random_start
+        self.images = True  # draw pixels and map_image at each step (False: rollouts that read neither)
         self.reward_weights = reward_weights or RewardWeights()
         self.trajectory_options = TrajectoryOptions(
             camera_size=camera_size,
@@ -308,13 +315,12 @@ class ExplorationEnv(gym.Env):
         stamp = pose.stamp
         visible = objects_in_view(self.world, pose, state["objects"], self.camera_fov_rad, self.camera_range_m)
         scan = self._scan_layout(stamp)
-        ranges = cast_ranges(self.world, pose.x, pose.y, pose.yaw + self._ray_offsets, self.lidar_range_m)
-        image = render_camera(self.world, pose, self.camera, state["objects"], distance=ranges[self.lidar_beams :])
-        messages: list[SensorMessage] = [
-            pose,
-            scan_with_ranges(scan, ranges[: self.lidar_beams]),
-            CameraFrame(stamp, np.ascontiguousarray(image.transpose(1, 2, 0))),
-        ]
+        offsets = self._ray_offsets if self.images else self._ray_offsets[: self.lidar_beams]
+        ranges = cast_ranges(self.world, pose.x, pose.y, pose.yaw + offsets, self.lidar_range_m)
+        messages: list[SensorMessage] = [pose, scan_with_ranges(scan, ranges[: self.lidar_beams])]
+        if self.images:
+            image = render_camera(self.world, pose, self.camera, state["objects"], distance=ranges[self.lidar_beams :])
+            messages.append(CameraFrame(stamp, np.ascontiguousarray(image.transpose(1, 2, 0))))
         if visible.any():
             xy = state["objects"][visible]
             ids = np.flatnonzero(visible)
@@ -336,7 +342,7 @@ class ExplorationEnv(gym.Env):
         sensors, guard = self._state["sensors"], self._state["guard"]
         lidar_cells = int(np.count_nonzero(sensors.mapper.grid.lidar_seen))
         guard.moved(np.array([sensors.pose.x, sensors.pose.y]), remaining_m, lidar_cells, cannot_get_nearer=cannot_get_nearer)
-        observation = sensors.observation(camera=True, keep=guard.keeps, first=guard.continues_goal)
+        observation = sensors.observation(camera=self.images, map_image=self.images, keep=guard.keeps, first=guard.continues_goal)
         if not observation[keys.CANDIDATE_MASK].any():
             options = self.trajectory_options.mapping.candidates
             wide = replace(options, search_range_m=float(max(self.world.size_m)))

@@ -70,6 +70,7 @@ class _Roller:
 
     def __init__(self, env_bytes: bytes, policy_bytes: bytes, gamma: float, max_steps: int | None, seed: int):
         self.env: ExplorationEnv = pickle.loads(env_bytes)
+        self.env.images = False  # the policies read candidates only: the same returns without drawing images
         self.policy: CandidatePolicy = pickle.loads(policy_bytes)
         self.gamma, self.max_steps, self.seed = gamma, max_steps, seed
 

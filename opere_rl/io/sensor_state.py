@@ -57,12 +57,13 @@ class SensorState:
         self.mapper = ExplorationMapper(self.options.mapping)
 
     def observation(
-        self, *, camera: bool, decision: Decision | None = None, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None
+        self, *, camera: bool, map_image: bool = True, decision: Decision | None = None, keep: ViewpointFilter | None = None,
+        first: ViewpointFilter | None = None,
     ) -> dict[str, np.ndarray]:
-        """The state at the latest pose: the mapper's keys, ``pixels`` (with
-        ``camera``), and the candidates of ``decision`` where one is given
+        """The state at the latest pose: the mapper's keys (``map_image`` only with
+        ``map_image``), ``pixels`` (with ``camera``), and the candidates of ``decision`` where one is given
         (else the mapper's, none of them ruled out by ``keep``, those ``first`` marks first)."""
-        observation = self.mapper.observation(self.pose, candidates=decision is None, keep=keep, first=first)
+        observation = self.mapper.observation(self.pose, candidates=decision is None, image=map_image, keep=keep, first=first)
         if camera:
             observation[keys.PIXELS] = square_image(self.frame.image, self.options.camera_size)
         if decision is not None:

@@ -160,22 +160,21 @@ class ExplorationMapper:
         return np.array([np.count_nonzero(grid.camera_seen), np.count_nonzero(grid.lidar_seen), len(self.objects)], dtype=np.float32)
 
     def observation(
-        self, pose: Pose2D, *, candidates: bool = True, keep: ViewpointFilter | None = None, first: ViewpointFilter | None = None
+        self, pose: Pose2D, *, candidates: bool = True, image: bool = True, keep: ViewpointFilter | None = None,
+        first: ViewpointFilter | None = None,
     ) -> dict[str, np.ndarray]:
-        """The map part of a state at ``pose``: ``pose``, ``coverage``,
-        ``map_image`` uint8 [3, M, M] and, with ``candidates``, ``candidates``
-        float32 [K, F] and ``candidate_mask`` bool [K] (a logged decision may
-        bring its own), none of them ruled out by ``keep``, those ``first`` marks first."""
+        """The map part of a state at ``pose``: ``pose``, ``coverage``, with
+        ``image`` ``map_image`` uint8 [3, M, M], and with ``candidates``,
+        ``candidates`` float32 [K, F] and ``candidate_mask`` bool [K] (a logged
+        decision may bring its own), none of them ruled out by ``keep``, those ``first`` marks first."""
         options = self.options
         half_extent = options.map_extent_m / np.sqrt(2) + options.resolution
         if candidates:
             half_extent = max(options.candidates.search_range_m, half_extent)
         view = local_view(self.grid, pose.x, pose.y, half_extent) if self.grid.shape[0] else None
-        observation = {
-            keys.POSE: pose.as_array(),
-            keys.COVERAGE: self.coverage(),
-            keys.MAP_IMAGE: map_image(self.grid, pose, size=options.map_size, extent_m=options.map_extent_m, view=view),
-        }
+        observation = {keys.POSE: pose.as_array(), keys.COVERAGE: self.coverage()}
+        if image:
+            observation[keys.MAP_IMAGE] = map_image(self.grid, pose, size=options.map_size, extent_m=options.map_extent_m, view=view)
         if candidates:
             observation[keys.CANDIDATES], observation[keys.CANDIDATE_MASK] = candidate_viewpoints(
                 self.grid, pose, options.candidates, view, keep, first
