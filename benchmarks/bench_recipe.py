@@ -2,12 +2,16 @@
 
 Runs ``recipes/opere_mc_td.py`` with the same overrides (by default one room
 site: ``envs=[room] num_seeds=1 workers=1``) on the baseline revision, in a
-temporary git worktree, then on this checkout (uncommitted changes included),
-one after the other in fresh processes, so that each has the machine to
-itself. Reports, from the two ``results.json``:
+temporary git worktree, and on this checkout (uncommitted changes included),
+side by side in two fresh processes of one torch thread each (the recipe's
+``threads``), so that both see the same machine load: on this project's
+noisy 2-core hosts one run after the other moved unchanged stages by up to
+1.6 ×, side by side by at most 3 %. The stages a change leaves alone are the
+control. Reports, from the two ``results.json``:
 
 - ``stages_s``: each stage's seconds summed over the runs (environments and
-  sites), baseline and candidate, and their ratio (baseline / candidate);
+  sites, ``workers`` of them at a time in each process), baseline and
+  candidate, and their ratio (baseline / candidate);
 - ``tables_identical``: whether every table, claim, drift, departure and
   offset entry is the same number for number;
 - ``differences``: every other leaf that moved (the tuning's per-setting
@@ -41,15 +45,22 @@ IGNORED = {("seconds",), ("stages",), ("config", "output_dir")}
 TABLES = ("table1", "table2", "table3", "table4", "claims", "drift", "departure", "offset")
 
 
-def run_recipe(tree: Path, overrides: list[str], output_dir: Path) -> dict[str, Any]:
-    """``results.json`` of one fresh run of the recipe from ``tree`` (its own library) into ``output_dir``."""
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    command = [sys.executable, "recipes/opere_mc_td.py", *overrides, "progress=false", f"output_dir={output_dir}"]
-    result = subprocess.run(command, cwd=tree, capture_output=True, text=True, env=env)
-    if result.returncode != 0:
-        tail = (result.stderr.strip() or result.stdout.strip() or "?").splitlines()[-1]
-        raise SystemExit(f"bench_recipe: the recipe failed in {tree}: {tail}")
-    return json.loads((output_dir / "results.json").read_text())
+def run_recipes(trees: dict[str, Path], overrides: list[str], work: Path) -> dict[str, dict[str, Any]]:
+    """``results.json`` of one fresh run of the recipe from each of ``trees`` (side: its checkout, with its own
+    library), all started at once, each writing under ``work / side``."""
+    running = {}
+    for side, tree in trees.items():
+        env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
+        command = [sys.executable, "recipes/opere_mc_td.py", *overrides, "threads=1", "progress=false", f"output_dir={work / side}"]
+        running[side] = subprocess.Popen(command, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    results = {}
+    for side, process in running.items():
+        out, err = process.communicate()
+        if process.returncode != 0:
+            tail = (err.strip() or out.strip() or "?").splitlines()[-1]
+            raise SystemExit(f"bench_recipe: the recipe failed in {trees[side]}: {tail}")
+        results[side] = json.loads((work / side / "results.json").read_text())
+    return results
 
 
 def leaves(value: Any, path: tuple = ()) -> dict[tuple, Any]:
@@ -92,8 +103,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                               "overrides": overrides}
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as work, revision_tree(commit) as tree:
-        baseline = run_recipe(tree, overrides, Path(work) / "baseline")
-        candidate = run_recipe(ROOT, overrides, Path(work) / "candidate")
+        runs = run_recipes({"baseline": tree, "candidate": ROOT}, overrides, Path(work))
+    baseline, candidate = runs["baseline"], runs["candidate"]
     b, c = stage_seconds(baseline), stage_seconds(candidate)
     result["stages_s"] = {stage: {"baseline": b[stage], "candidate": c[stage], "speedup": b[stage] / c[stage]}
                           for stage in b if stage in c and c[stage] > 0}
