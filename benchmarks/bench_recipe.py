@@ -6,8 +6,9 @@ temporary git worktree, and on this checkout (uncommitted changes included),
 side by side in two fresh processes of one torch thread each (the recipe's
 ``threads``), so that both see the same machine load: on this project's
 noisy 2-core hosts one run after the other moved unchanged stages by up to
-1.6 ×, side by side by at most 3 %. The stages a change leaves alone are the
-control. Reports, from the two ``results.json``:
+1.6 ×, side by side training by 0.92-1.04 ×. The stages a change leaves
+alone are the control (the baseline's first stage also compiles its fresh
+worktree's bytecode). Reports, from the two ``results.json``:
 
 - ``stages_s``: each stage's seconds summed over the runs (environments and
   sites, ``workers`` of them at a time in each process), baseline and
