@@ -10,6 +10,9 @@ beams) with a FrontierPolicy:
   detection (``objects_in_view``), mapping (``SensorState.feed`` and
   ``.observation``), planning (``ExplorationEnv._plan``), the policy, and the
   rest; each function's time excludes the timed functions it calls;
+- steps/s with the images drawn and without (``env.images`` off, what
+  ground-truth rollouts run) at 32, 64 and 224 px, the same seeds and actions,
+  alternating runs, and the ratio;
 - a worker's env: building it from its constructor arguments against a pickle
   round trip of the env (what :func:`ground_truth_values` sends);
 - rollouts/s of :func:`ground_truth_values` with 1 and 2 processes on the same
@@ -153,6 +156,22 @@ def bench_steps(steps: int, repeats: int) -> dict[str, Any]:
         "ms_per_step": 1000.0 / statistics.median(rates),
         "share_of_step_time": shares,
     }
+
+
+def bench_images(steps: int, repeats: int) -> dict[str, Any]:
+    """Steps/s with ``images`` on and off at the recipes' image sizes (32: the default, 64, 224: the paper's)."""
+    from opere_rl.envs import ExplorationEnv, FrontierPolicy
+
+    result = {}
+    for px in (32, 64, 224):
+        env, policy, rates = ExplorationEnv(camera_size=px, map_size=px), FrontierPolicy(), {True: [], False: []}
+        for r in range(repeats):
+            for images in (True, False):
+                env.images = images
+                rates[images].append(steps / run_steps(env, policy, steps, np.random.default_rng(r))[0])
+        drawn, blind = statistics.median(rates[True]), statistics.median(rates[False])
+        result[f"{px}px"] = {"drawn_steps_per_s": drawn, "blind_steps_per_s": blind, "speedup": blind / drawn}
+    return result
 
 
 def _timed_steps(steps: int) -> float:
@@ -343,6 +362,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report = {
         "machine_at_start": describe_machine(),
         "env_steps": bench_steps(steps, repeats),
+        "images_off": bench_images(steps, repeats),
         "worker_env": bench_worker_env(),
         "ground_truth_rollouts": bench_rollouts(n_states, n_rollouts, max_steps, rollout_repeats),
         "simulate_dataset": bench_simulate(sim_episodes, sim_steps, sim_repeats),
