@@ -1,7 +1,8 @@
 """Every benchmark in one go, one JSON: ingest, simulator (env steps, ground-truth scaling), value module
 (training samples/s, online step latency, fast-path ratios), out-of-core training (peak RSS of an epoch
 over a 4 GB dataset), the recipe's FQE epoch against Ours' epoch, the default ensemble's speed against the
-code before issue 28 (training, prediction, online step) and one small recipe run profiled by stage and operator.
+code before issue 28 (training, prediction, online step), one small recipe run profiled by stage and operator,
+and the recipe's stages and results against an earlier commit.
 
 Each benchmark runs in its own process (its own torch thread settings) and
 writes its JSON; this collects them, with the machine they ran on, under one
@@ -39,6 +40,9 @@ BENCHMARKS = {
     # the default ensemble against a3033c7, the last commit before issue 28's speed work
     "speed": ("bench_speed.py", ["--against", "a3033c7", "--busy", "2"], ["--against", "a3033c7", "--rounds", "1", "--steps", "10"]),
     "profile": ("bench_profile.py", [], ["site.budget=10", "site.behaviour_missions=2"]),
+    # the recipe on one room site against e839f12, the commit before the fused TD(λ) window
+    "recipe": ("bench_recipe.py", ["--against", "e839f12"],
+               ["--against", "e839f12", "envs=[room]", "num_seeds=1", "workers=1", "site.budget=10", "site.behaviour_missions=2"]),
 }
 
 

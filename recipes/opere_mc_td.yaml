@@ -1,7 +1,7 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
 # protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
-# missions. The full default took 25 min on the project's 2-core CPU (commit e181822), 3-5.5 min per (environment,
-# site) run, two at a time (see docs/report.md).
+# missions. The full default took 40 min on the project's 2-core CPU (commit b5d2564; 25 min at e181822 on a faster
+# day of that host), 5-8 min per (environment, site) run, two at a time (see docs/report.md).
 # protocol=transfer took 11.4 min (95-124 s per run, commit b2198ab). `preset=paper` is the paper's scale.
 defaults:
   - _self_
@@ -66,7 +66,7 @@ online:              # every lr × trainable × anchor × lmbda is tried on the 
   trainable: [all, head]     # all parameters, or only the members' MLP heads (encoders frozen)
   anchor: [0.0]              # L2 pull back to the offline weights
   lmbda: [0.0, 0.9]          # 0: TD(0) on each new transition; > 0: TD(λ) over the latest `window` transitions
-  window: 4          # transitions per TD(λ) update (the newest last); ~2.5x the cost of a TD(0) step
+  window: 4          # transitions per TD(λ) update (the newest last): one pass, ~1.6x a TD(0) step (docs/benchmarks.md)
   updates_per_step: 1
 
 baselines:
