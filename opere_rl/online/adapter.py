@@ -322,13 +322,14 @@ class OnlineTDAdapter:
         # the loss's regression: mean over members, then over the steps (no mask in a stream)
         return distance_loss(members[:-1], targets, loss.loss_function).mean()
 
-    def _update(self, steps: TensorDictBase, members: torch.Tensor | None = None) -> bool:
-        """One optimiser step on ``steps`` (the transition, or the window: :meth:`_steps_with`), from the fused
-        pass's ``members`` where given; False where skipped (non-finite loss or gradient)."""
+    def _update(self, steps: TensorDictBase, members: torch.Tensor | None = None, fused: bool = False) -> bool:
+        """One optimiser step on ``steps`` (the transition, or the window: :meth:`_steps_with`); ``fused`` (a chain
+        of steps, :meth:`_chained`): from the fused pass's ``members``, a new pass where not given. False where
+        skipped (non-finite loss or gradient)."""
         self._zero_grads()
-        if members is None and self.fused and self._chained(steps):
+        if fused and members is None:
             members = self._chain_values(steps)[0]
-        if members is not None:
+        if fused:
             loss = self._fused_loss(steps, members)
         elif self.window_loss is not None:
             loss = self.window_loss(steps)["loss_value"]
@@ -406,15 +407,17 @@ class OnlineTDAdapter:
         return self._served(prediction, good)
 
     def _learn(self, transition: TensorDictBase, steps: TensorDictBase | None, updates: int, members: torch.Tensor | None = None) -> None:
-        """``updates`` updates on ``steps`` (the first from the fused pass's ``members`` where given), the
-        transition joining the window; ``steps`` ``None`` (not learnt from): all counted skipped, the window emptied."""
+        """``updates`` updates on ``steps``, fused where the fused pass's ``members`` are given (the first update
+        from them, each later one from a pass of its own), the transition joining the window; ``steps`` ``None``
+        (not learnt from): all counted skipped, the window emptied."""
         if steps is None:
             self.skipped += updates
             self._recent.clear()
             return
         self._recent.append(transition)
         for done in range(updates):
-            if not self._update(steps, members if done == 0 else None):  # θ' did not change: the rest would repeat it
+            first = members if done == 0 else None
+            if not self._update(steps, first, fused=members is not None):  # θ' did not change: the rest would repeat it
                 self.skipped += updates - 1 - done
                 self._recent.clear()
                 return
