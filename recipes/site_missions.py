@@ -1,0 +1,212 @@
+"""What more earlier missions at a site buy the value: `python recipes/site_missions.py [key=value ...]`.
+
+The site protocol's default learns each site from 12 behaviour missions (the
+paper: 10-15), and at that size Ours cannot be told from Time-only
+(docs/report.md). This study asks whether the images' share of the return
+grows with the missions: at each probe site (sites ``seed`` … ``seed +
+num_seeds - 1``, by default 5 and 6, which no reported run uses), the
+default's value (Ours without online adaptation: the same network, budget,
+early stopping and seed as ``opere_mc_td.py``) and the image-free baselines
+(Time-only, Coverage-only, Pose) are fitted on the first n of the site's
+behaviour missions for each n in ``counts`` (nested: the first 12 are the
+default's 12), the epoch chosen on the same validation missions, and all are
+scored on the same target-policy test missions (seeds of their own, as in
+the default). The configuration is ``opere_mc_td.yaml``'s, so every setting
+but the counts is the default's.
+
+Reported per environment and count: each predictor's test NRMSE (pooled over
+a site's test missions, the mean over sites) and its gain over Time-only,
+1 − MSE / MSE(Time-only), with 95 % bootstrap intervals over sites, then
+their test missions (a verdict needs 2 sites). Writes ``results.json``,
+``results.md`` and ``figures/site_missions.png`` to ``output_dir``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from opere_mc_td_utils import budget, ensemble_predictions, run_layout, stage_seed, train_mc
+from opere_rl import keys
+from opere_rl.atomic import write_results
+from opere_rl.data import episodes_of, load_dataset, with_time_left
+from opere_rl.envs import BehaviourPolicy, TargetPolicy
+from opere_rl.envs.simulate import simulate_dataset
+from opere_rl.envs.splits import check_env_names
+from opere_rl.errors import OpereError, run_command
+from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, bootstrap_interval, claim_verdict, nrmse
+from opere_rl.modules import make_value_ensemble
+from opere_rl.plotting import signal_figure
+from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY, fit_baselines
+
+#: The compared predictors, Ours first; gains are over Time-only.
+PREDICTORS = ("Ours", COVERAGE_ONLY, POSE, TIME_ONLY)
+
+
+def first_missions(data, n: int):
+    """The first ``n`` episodes of the flat dataset ``data`` [N] (contiguous episodes, storage order)."""
+    return torch.cat(episodes_of(data)[:n])
+
+
+def site_data(cfg: DictConfig, env_name: str, seed: int, folder: Path) -> dict:
+    """Site ``seed``'s missions as the default simulates them (:func:`opere_mc_td_utils.run_layout` with
+    ``max(counts)`` behaviour missions): ``{"train", "validation", "test"}`` datasets with the time left."""
+    config = OmegaConf.merge(cfg, {"site": {"behaviour_missions": max(cfg.counts)}})
+    layout, target = run_layout(config, env_name, seed), TargetPolicy()
+    sets = {}
+    for split, [(world, policy, count, sim_seed)] in layout.splits.items():
+        actor = BehaviourPolicy(seed * 100) if policy == "behaviour" else target  # the default's behaviour seed
+        path = folder / split
+        if not path.exists():
+            simulate_dataset(layout.env(world), actor, path, episodes=count, seed=sim_seed, gamma=cfg.data.gamma,
+                             progress=False)
+        sets[split] = with_time_left(load_dataset(path / "dataset").storage[:], layout.horizon)
+    sets["horizon"] = layout.horizon
+    return sets
+
+
+def site_run(config: dict, env_name: str, seed: int) -> dict:
+    """One site: for each n in ``counts``, Ours and the image-free baselines fitted on the first n behaviour
+    missions; returns the test truth [T], episode ids [T], each (n, predictor)'s test predictions [T], Ours'
+    validation curve per n (epoch 0: its time baseline alone) and the seconds spent."""
+    cfg = OmegaConf.create(config)
+    torch.set_num_threads(cfg.threads)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    started = time.perf_counter()
+    sets = site_data(cfg, env_name, seed, Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}")
+    test, m = sets["test"], cfg.model
+    out = {"truth": test.get(keys.MC_RETURN)[:, 0].clone(), "episode": test.get(keys.EPISODE)[:].clone(),
+           "predictions": {}, "curves": {}}
+    data_seconds = time.perf_counter() - started
+    for n in cfg.counts:
+        train = first_missions(sets["train"], n)
+        seed_models = stage_seed(env_name, seed, "models")  # the default's: Ours' initialisation and batches
+        value = make_value_ensemble(m.members, horizon=sets["horizon"] if m.time_left else None, hidden=m.hidden,
+                                    pretrained=m.pretrained, seed=seed_models)
+        out["curves"][n] = train_mc(value, train, budget(cfg.train), seed_models, None, f"Ours ({n} missions)",
+                                    sets["validation"], cfg.train.patience)
+        baselines = fit_baselines(train, pose=True)
+        out["predictions"][n] = {"Ours": ensemble_predictions(value, test)["value"],
+                                 **{name: baselines[name].predict(test).float() for name in PREDICTORS[1:]}}
+    out["seconds"] = {"data": round(data_seconds, 1), "all": round(time.perf_counter() - started, 1)}
+    return out
+
+
+def mission_errors(run: dict, n: int, name: str) -> list[tuple[float, float, int]]:
+    """Per test mission of ``run``: (``name``'s summed squared error at count ``n``, Time-only's, steps)."""
+    episode, truth = run["episode"], run["truth"]
+    predictions = run["predictions"][n]
+    units = []
+    for e in torch.unique(episode):
+        rows = episode == e
+        squared = lambda key: float(((predictions[key][rows].double() - truth[rows].double()) ** 2).sum())
+        units.append((squared(name), squared(TIME_ONLY), int(rows.sum())))
+    return units
+
+
+def gain(units: list[tuple[float, float, int]]) -> float | None:
+    """1 − Σ squared error / Σ Time-only's over the units (test missions); None where Time-only is exact."""
+    base = sum(u[1] for u in units)
+    return None if base <= 0 else 1.0 - sum(u[0] for u in units) / base
+
+
+def summary(cfg: DictConfig, runs: list[dict]) -> dict:
+    """Per count and predictor: test NRMSE (pooled over each site's test missions, the mean over sites), the
+    gain over Time-only with its 95 % interval (sites, then missions) and its verdict; Ours' chosen epochs."""
+    table = {}
+    for n in cfg.counts:
+        table[n] = {}
+        for name in PREDICTORS:
+            units = [mission_errors(run, n, name) for run in runs]
+            gains = [g for g in map(gain, units) if g is not None]
+            ci = bootstrap_interval(units, gain, seed=cfg.seed) if name != TIME_ONLY else None
+            table[n][name] = {
+                "nrmse": sum(nrmse(run["predictions"][n][name], run["truth"]) for run in runs) / len(runs),
+                "gain": sum(gains) / len(gains) if gains and name != TIME_ONLY else None,
+                "ci": ci,
+                "verdict": claim_verdict(ci if len(runs) >= MIN_SEEDS_FOR_A_VERDICT else None, lower_is_better=False),
+            }
+        table[n]["Ours"]["epochs"] = [int(torch.tensor(run["curves"][n]).argmin()) for run in runs]
+    return table
+
+
+def markdown(cfg: DictConfig, results: dict[str, dict]) -> str:
+    counts = list(cfg.counts)
+    lines = [
+        f"# What more earlier missions at a site buy ({cfg.num_seeds} probe sites per environment from site "
+        f"{cfg.seed}; {cfg.site.validation_missions} validation and {cfg.site.test_missions} test missions each)",
+        "",
+        "Test NRMSE (mean over sites) and gain over Time-only, 1 − MSE / MSE(Time-only) [95 % bootstrap interval: "
+        "sites, then their test missions] (verdict of \"lower error than Time-only\").",
+        "",
+        "| env | predictor | " + " | ".join(f"{n} missions" for n in counts) + " |",
+        "|---|---|" + "---|" * len(counts),
+    ]
+    for env_name, table in results.items():
+        for name in PREDICTORS:
+            cells = []
+            for n in counts:
+                e = table[n][name]
+                cell = f"{e['nrmse']:.3f}"
+                if e["gain"] is not None:
+                    interval = "" if e["ci"] is None else f" [{100 * e['ci'][0]:+.0f}, {100 * e['ci'][1]:+.0f}]"
+                    cell += f", {100 * e['gain']:+.1f} %{interval} ({e['verdict']})"
+                cells.append(cell)
+            lines.append(f"| {env_name} | {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {env_name} | Ours' epochs | " + " | ".join(str(table[n]["Ours"]["epochs"]) for n in counts) + " |")
+    return "\n".join(lines + [""])
+
+
+def check_config(cfg: DictConfig) -> None:
+    check_env_names(cfg.envs)
+    counts = list(cfg.counts)
+    if not counts or any(not isinstance(n, int) or n < 2 for n in counts) or counts != sorted(set(counts)):
+        raise OpereError(f"counts must be increasing mission counts >= 2, got {counts}", "counts")
+    site = cfg.site
+    if min(cfg.num_seeds, cfg.workers, cfg.threads, site.validation_missions, site.test_missions) < 1:
+        raise OpereError("num_seeds, workers, threads, site.validation_missions and site.test_missions must be >= 1", "config")
+
+
+def run(cfg: DictConfig) -> None:
+    check_config(cfg)
+    out, started = Path(cfg.output_dir), time.perf_counter()
+    jobs = [(env_name, cfg.seed + i) for env_name in cfg.envs for i in range(cfg.num_seeds)]
+    config = OmegaConf.to_container(cfg, resolve=True)
+    done = {}
+    with ProcessPoolExecutor(min(cfg.workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(site_run, config, *job): job for job in jobs}
+        for future in tqdm(as_completed(futures), total=len(jobs), desc="sites", unit="site", disable=not cfg.progress):
+            done[futures[future]] = future.result()
+    runs = {env_name: [done[env_name, cfg.seed + i] for i in range(cfg.num_seeds)] for env_name in cfg.envs}
+    results = {env_name: summary(cfg, env_runs) for env_name, env_runs in runs.items()}
+    if len(cfg.envs) > 1:
+        results["all"] = summary(cfg, [run for env_runs in runs.values() for run in env_runs])
+    text = markdown(cfg, results)
+    gains = {env: {name: {n: table[n][name] for n in cfg.counts} for name in PREDICTORS[:-1]} for env, table in results.items()}
+    signal_figure(gains, out / "figures" / "site_missions.png", {env: "behaviour missions at the site" for env in gains})
+    seconds = time.perf_counter() - started
+    write_results(out, {"config": config, "missions": results,
+                        "seconds": {"all": round(seconds, 1),
+                                    "runs": {f"{e}/{s}": done[e, s]["seconds"] for e, s in jobs}}}, text)
+    print(text)
+    print(f"done in {seconds:.0f} s; results in {out}")
+
+
+@hydra.main(config_path=".", config_name="site_missions", version_base=None)
+def main(cfg: DictConfig) -> None:
+    status = run_command("site_missions", lambda: run(cfg))
+    if status:
+        sys.exit(status)
+
+
+if __name__ == "__main__":
+    main()
