@@ -5,7 +5,8 @@ A page's blocks run in order in one fresh interpreter, in an empty working folde
 an earlier block of the same page made, and nothing else: bash blocks through ``bash -e``, python blocks as one script, sharing their names. A block
 preceded by ``<!-- doc-test: illustrative -->`` (a placeholder file name, a run of many minutes) is not run;
 one preceded by ``<!-- doc-test: shared-data -->`` runs only where ``../shared/data`` is present (the page's
-later blocks then too). Every other block runs: a shell command shown is either run here or marked.
+later blocks then too). Every other block runs: a shell command shown is either run here or marked, and the
+marked ones and those written inline in prose are checked as written by tests/test_doc_commands.py.
 """
 
 from __future__ import annotations
