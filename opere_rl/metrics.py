@@ -311,6 +311,19 @@ def pooled_fit(metric: Callable[[ArrayLike, ArrayLike], float], key: str, other:
     return statistic
 
 
+def gain_over_baseline(units: list[tuple[float, float]]) -> float | None:
+    """A statistic for :func:`bootstrap_interval`: 1 − Σ squared error / Σ the baseline's squared error over
+    ``units``, each (a method's summed squared error, the baseline's) on one unit (e.g. a test episode); the
+    share of the baseline's error the method removes. None where the baseline is exact (its sum 0).
+
+    Examples:
+        >>> gain_over_baseline([(1.0, 4.0), (2.0, 2.0)])
+        0.5
+    """
+    base = sum(u[1] for u in units)
+    return None if base <= 0 else 1.0 - sum(u[0] for u in units) / base
+
+
 def mean_and_interval(groups: list[list], statistic: Callable[[list], float | None], *, seed: int = 0) -> dict:
     """``{"mean", "ci"}``: the mean over groups (seeds) of ``statistic`` on all of a group's units (None where no
     group has a finite value) and its :func:`bootstrap_interval` (groups, then units)."""

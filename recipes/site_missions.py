@@ -43,7 +43,7 @@ from opere_rl.envs import BehaviourPolicy, TargetPolicy
 from opere_rl.envs.simulate import simulate_dataset
 from opere_rl.envs.splits import check_env_names
 from opere_rl.errors import OpereError, run_command
-from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, bootstrap_interval, claim_verdict, nrmse
+from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, bootstrap_interval, claim_verdict, gain_over_baseline as gain, nrmse
 from opere_rl.modules import make_value_ensemble
 from opere_rl.plotting import signal_figure
 from opere_rl.predictors import COVERAGE_ONLY, POSE, TIME_ONLY, fit_baselines
@@ -101,22 +101,11 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
     return out
 
 
-def mission_errors(run: dict, n: int, name: str) -> list[tuple[float, float, int]]:
-    """Per test mission of ``run``: (``name``'s summed squared error at count ``n``, Time-only's, steps)."""
-    episode, truth = run["episode"], run["truth"]
-    predictions = run["predictions"][n]
-    units = []
-    for e in torch.unique(episode):
-        rows = episode == e
-        squared = lambda key: float(((predictions[key][rows].double() - truth[rows].double()) ** 2).sum())
-        units.append((squared(name), squared(TIME_ONLY), int(rows.sum())))
-    return units
-
-
-def gain(units: list[tuple[float, float, int]]) -> float | None:
-    """1 − Σ squared error / Σ Time-only's over the units (test missions); None where Time-only is exact."""
-    base = sum(u[1] for u in units)
-    return None if base <= 0 else 1.0 - sum(u[0] for u in units) / base
+def mission_errors(run: dict, n: int, name: str) -> list[tuple[float, float]]:
+    """Per test mission of ``run``: (``name``'s summed squared error at count ``n``, Time-only's)."""
+    episode, truth, predictions = run["episode"], run["truth"].double(), run["predictions"][n]
+    squared = lambda key, rows: float(((predictions[key][rows].double() - truth[rows]) ** 2).sum())
+    return [(squared(name, episode == e), squared(TIME_ONLY, episode == e)) for e in torch.unique(episode)]
 
 
 def summary(cfg: DictConfig, runs: list[dict]) -> dict:

@@ -39,7 +39,7 @@ from opere_rl.envs import BehaviourPolicy, TargetPolicy
 from opere_rl.envs.simulate import WorldEpisode, episode_seed, simulate_in_worlds
 from opere_rl.envs.splits import WORLDS_PER_RUN, check_env_names
 from opere_rl.errors import OpereError, run_command
-from opere_rl.metrics import bootstrap_interval
+from opere_rl.metrics import bootstrap_interval, gain_over_baseline as gain
 from opere_rl.plotting import signal_figure
 from opere_rl.predictors import (
     COVERAGE_ONLY, MAP_STATISTICS, TIME_ONLY, CoverageOnlyPredictor, MapStatisticsPredictor, TimeOnlyPredictor,
@@ -111,12 +111,6 @@ def predictors(folds: int) -> dict:
     }
 
 
-def gain(units: list) -> float | None:
-    """1 − Σ squared error / Σ Time-only's squared error over the units (episodes: (method's, Time-only's) sums)."""
-    base = sum(u[1] for u in units)
-    return None if base <= 0 else 1.0 - sum(u[0] for u in units) / base
-
-
 def squared_errors(cfg: DictConfig, train: list, test: list) -> tuple[dict[str, list[torch.Tensor]], dict[str, float | None]]:
     """Each predictor fitted on the ``train`` trajectories: its squared errors on each ``test`` trajectory
     against the MC return, and its fitted ridge strength (None for Time-only)."""
@@ -129,7 +123,7 @@ def squared_errors(cfg: DictConfig, train: list, test: list) -> tuple[dict[str, 
 
 def gain_units(groups: list[dict[str, list[torch.Tensor]]], name: str) -> list[list[tuple[float, float]]]:
     """Per group (the squared errors per test episode by predictor: all test worlds as one group, or a
-    held-out floor plan each), per episode: (``name``'s, Time-only's) summed squared errors, what :func:`gain` reads."""
+    held-out floor plan each), per episode: (``name``'s, Time-only's) summed squared errors, what :func:`~opere_rl.metrics.gain_over_baseline` reads."""
     return [[(float(e.sum()), float(b.sum())) for e, b in zip(group[name], group[TIME_ONLY])] for group in groups]
 
 
