@@ -1,6 +1,6 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
 # protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
-# missions. The full default took 40 min on the project's 2-core CPU (commit b5d2564; 25 min at e181822 on a faster
+# missions. The full default took 40-47 min on the project's 2-core CPU (commits b5d2564, 1609933; 25 min at e181822 on a faster
 # day of that host), 5-8 min per (environment, site) run, two at a time (see docs/report.md).
 # protocol=transfer took 11.4 min (95-124 s per run, commit b2198ab). `preset=paper` is the paper's scale.
 defaults:
