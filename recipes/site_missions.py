@@ -87,9 +87,9 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
     out = {"truth": test.get(keys.MC_RETURN)[:, 0].clone(), "episode": test.get(keys.EPISODE)[:].clone(),
            "predictions": {}, "curves": {}}
     data_seconds = time.perf_counter() - started
+    seed_models = stage_seed(env_name, seed, "models")  # the default's: Ours' initialisation and batches
     for n in cfg.counts:
         train = first_missions(sets["train"], n)
-        seed_models = stage_seed(env_name, seed, "models")  # the default's: Ours' initialisation and batches
         value = make_value_ensemble(m.members, horizon=sets["horizon"] if m.time_left else None, hidden=m.hidden,
                                     pretrained=m.pretrained, seed=seed_models)
         out["curves"][n] = train_mc(value, train, budget(cfg.train), seed_models, None, f"Ours ({n} missions)",

@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from opere_rl import keys
 from opere_rl.data import load_dataset, select_episodes
 from opere_rl.envs import TargetPolicy
-from opere_rl.metrics import nrmse
+from opere_rl.metrics import claim_verdict, nrmse
 from opere_rl.predictors import PosePredictor, TimeOnlyPredictor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +89,7 @@ def test_baseline_figures_follow_from_the_missions(small_run: Path) -> None:
         assert entry["Time-only"]["gain"] is None and entry["Time-only"]["ci"] is None
         assert entry["Pose"]["gain"] == pytest.approx(sum(gains) / 2, rel=1e-5, abs=1e-7)
         low, high = entry["Pose"]["ci"]
-        assert low <= high and entry["Pose"]["verdict"] in ("holds", "does not hold", "cannot tell")
+        assert low <= high and entry["Pose"]["verdict"] == claim_verdict([low, high], lower_is_better=False)
         assert len(entry["Ours"]["epochs"]) == 2 and all(e in (0, 1) for e in entry["Ours"]["epochs"])
     text = (small_run / "results.md").read_text()
     assert "| room | Ours |" in text and "3 missions" in text
