@@ -25,23 +25,22 @@ import hydra
 import torch
 import torch.distributed as dist
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    CHECKPOINTS, RunFolder, barrier, budget, concat_datasets, decision_points,
+    CHECKPOINTS, RunFolder, budget, datasets, decision_points,
     ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
     online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
-    target_scale, train_dice, train_fqe, train_is, train_mc, with_target_probs,
+    target_scale, train_dice, train_fqe, train_is, train_mc,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
-from opere_rl.data import episodes_of, load_dataset, with_time_left
-from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, ground_truth_values
+from opere_rl.data import episodes_of
+from opere_rl.envs import ExplorationEnv, TargetPolicy, ground_truth_values
 from opere_rl.envs.rollout import replay_states
-from opere_rl.envs.simulate import episode_seed, simulate_dataset
+from opere_rl.envs.simulate import episode_seed
 from opere_rl.envs.splits import check_env_names
 from opere_rl.evaluation import RunLayout, closed_loop_mission
 from opere_rl.envs.value_planning import value_scorer
@@ -67,33 +66,6 @@ def start_distributed(cfg: DictConfig) -> None:
 
 
 # ---- the stages of one (environment, seed) run ---------------------------------------------------
-def simulated(cfg: DictConfig, folder: RunFolder, env: ExplorationEnv, part: str, policy, episodes: int,
-              sim_seed: int, target: TargetPolicy, horizon: int) -> TensorDictBase:
-    """The dataset [N] of ``episodes`` of ``policy`` in ``env``, simulated through MCAP logs into the run's
-    folder ``part`` (rank 0; reused where present), in memory, with the time left of a ``horizon``-step
-    budget and the target's π."""
-    path = folder.path / part
-    if rank() == 0 and not path.exists():
-        simulate_dataset(env, policy, path, episodes=episodes, seed=sim_seed, gamma=cfg.data.gamma, progress=cfg.progress)
-    barrier()
-    data = with_time_left(load_dataset(path / "dataset").storage[:], horizon)
-    return with_target_probs(data, target)
-
-
-def datasets(cfg: DictConfig, folder: RunFolder, layout: RunLayout, target: TargetPolicy) -> dict:
-    """Each split of ``layout`` (training: behaviour policy; validation, test and KTH: target policy) as one
-    dataset, its worlds' missions concatenated."""
-    sets = {}
-    for split, missions in layout.splits.items():
-        parts = []
-        for i, (world, policy, count, sim_seed) in enumerate(missions):
-            part = "kth" if world == "kth" else f"{split}_{'site' if world == 'site' else f'w{world}'}"
-            actor = BehaviourPolicy(folder.seed * 100 + i) if policy == "behaviour" else target
-            parts.append(simulated(cfg, folder, layout.env(world), part, actor, count, sim_seed, target, layout.horizon))
-        sets[split] = parts[0] if split == "kth" else concat_datasets(parts)
-    return sets
-
-
 def train_models(cfg: DictConfig, folder: RunFolder, layout: RunLayout, train, validation, device: torch.device,
                  logger: CSVLogger) -> dict:
     """Every model by name, fitted on ``train`` (or loaded from its checkpoint): Ours and the single network on

@@ -1,8 +1,8 @@
 """Pieces of the OPERE recipe (``opere_mc_td.py``), in TorchRL's ``sota-implementations`` shape: a run's
 folder of stage outputs (:class:`RunFolder`), the run's mission layout from the config (:func:`run_layout`; the
 layouts and the closed-loop missions themselves are the library's :mod:`opere_rl.evaluation`), the ``make_*``
-factories (models, online adapters, candidate scorers), training each estimator, predicting on the test
-episodes, and the regret's decision points.
+factories (models, online adapters, candidate scorers), each split's simulated datasets (:func:`datasets`),
+training each estimator, predicting on the test episodes, and the regret's decision points.
 
 Every function takes plain arguments (the config's sections) and the opere_rl
 library does the work; this file only wires it the way the paper's
@@ -31,15 +31,15 @@ from tqdm.auto import tqdm
 
 from opere_rl import keys
 from opere_rl.atomic import write_atomic
-from opere_rl.data import gather_rows
-from opere_rl.envs import ExplorationEnv, expert_choice
+from opere_rl.data import gather_rows, load_dataset, with_time_left
+from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, expert_choice
 from opere_rl.envs.lookahead import env_candidate_states
 from opere_rl.envs.policies import CandidatePolicy, NearestFrontierPolicy
 from opere_rl.envs.value_planning import (
     Scorer, best_valid, travel_steps, value_scorer, with_mission_time,
 )
 from opere_rl.envs.rollout import replay_states
-from opere_rl.envs.simulate import episode_seed
+from opere_rl.envs.simulate import episode_seed, simulate_dataset
 from opere_rl.errors import OpereError
 from opere_rl.evaluation import RunLayout, site_layout, transfer_layout
 from opere_rl.modules import (
@@ -420,6 +420,34 @@ def batched_eval(module: torch.nn.Module, data: TensorDictBase, out_keys: tuple,
             rows = torch.arange(start, min(start + batch_size, data.shape[0]))
             parts.append(module(gather_rows(data, rows).to(device)).select(*out_keys).cpu())
     return torch.cat(parts)
+
+
+# ---- data --------------------------------------------------------------------------------------
+def simulated(cfg, folder: RunFolder, env: ExplorationEnv, part: str, policy, episodes: int,
+              sim_seed: int, target: TargetPolicy, horizon: int) -> TensorDictBase:
+    """The dataset [N] of ``episodes`` of ``policy`` in ``env``, simulated through MCAP logs into the run's
+    folder ``part`` (rank 0; reused where present), in memory, with the time left of a ``horizon``-step
+    budget and the target's π."""
+    path = folder.path / part
+    if rank() == 0 and not path.exists():
+        simulate_dataset(env, policy, path, episodes=episodes, seed=sim_seed, gamma=cfg.data.gamma, progress=cfg.progress)
+    barrier()
+    data = with_time_left(load_dataset(path / "dataset").storage[:], horizon)
+    return with_target_probs(data, target)
+
+
+def datasets(cfg, folder: RunFolder, layout: RunLayout, target: TargetPolicy) -> dict:
+    """Each split of ``layout`` (training: behaviour policy; validation, test and KTH: target policy) as one
+    dataset, its worlds' missions concatenated."""
+    sets = {}
+    for split, missions in layout.splits.items():
+        parts = []
+        for i, (world, policy, count, sim_seed) in enumerate(missions):
+            part = "kth" if world == "kth" else f"{split}_{'site' if world == 'site' else f'w{world}'}"
+            actor = BehaviourPolicy(folder.seed * 100 + i) if policy == "behaviour" else target
+            parts.append(simulated(cfg, folder, layout.env(world), part, actor, count, sim_seed, target, layout.horizon))
+        sets[split] = parts[0] if split == "kth" else concat_datasets(parts)
+    return sets
 
 
 # ---- training --------------------------------------------------------------------------------

@@ -35,12 +35,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from opere_mc_td_utils import budget, ensemble_predictions, run_layout, stage_seed, train_mc
+from opere_mc_td_utils import RunFolder, budget, datasets, ensemble_predictions, run_layout, stage_seed, train_mc
 from opere_rl import keys
 from opere_rl.atomic import write_results
-from opere_rl.data import episodes_of, load_dataset, with_time_left
-from opere_rl.envs import BehaviourPolicy, TargetPolicy
-from opere_rl.envs.simulate import simulate_dataset
+from opere_rl.data import episodes_of
+from opere_rl.envs import TargetPolicy
 from opere_rl.envs.splits import check_env_names
 from opere_rl.errors import OpereError, run_command
 from opere_rl.metrics import MIN_SEEDS_FOR_A_VERDICT, bootstrap_interval, claim_verdict, gain_over_baseline as gain, nrmse
@@ -58,20 +57,12 @@ def first_missions(data, n: int):
 
 
 def site_data(cfg: DictConfig, env_name: str, seed: int, folder: Path) -> dict:
-    """Site ``seed``'s missions as the default simulates them (:func:`opere_mc_td_utils.run_layout` with
-    ``max(counts)`` behaviour missions): ``{"train", "validation", "test"}`` datasets with the time left."""
-    config = OmegaConf.merge(cfg, {"site": {"behaviour_missions": max(cfg.counts)}})
-    layout, target = run_layout(config, env_name, seed), TargetPolicy()
-    sets = {}
-    for split, [(world, policy, count, sim_seed)] in layout.splits.items():
-        actor = BehaviourPolicy(seed * 100) if policy == "behaviour" else target  # the default's behaviour seed
-        path = folder / split
-        if not path.exists():
-            simulate_dataset(layout.env(world), actor, path, episodes=count, seed=sim_seed, gamma=cfg.data.gamma,
-                             progress=False)
-        sets[split] = with_time_left(load_dataset(path / "dataset").storage[:], layout.horizon)
-    sets["horizon"] = layout.horizon
-    return sets
+    """Site ``seed``'s missions, simulated as the default simulates them (:func:`opere_mc_td_utils.datasets` on
+    :func:`~opere_mc_td_utils.run_layout` with ``max(counts)`` behaviour missions) into ``folder``:
+    ``{"train", "validation", "test"}`` datasets with the time left, and the missions' ``"horizon"``."""
+    config = OmegaConf.merge(cfg, {"site": {"behaviour_missions": max(cfg.counts)}, "progress": False})
+    layout = run_layout(config, env_name, seed)
+    return {**datasets(config, RunFolder(folder, env_name, seed), layout, TargetPolicy()), "horizon": layout.horizon}
 
 
 def site_run(config: dict, env_name: str, seed: int) -> dict:

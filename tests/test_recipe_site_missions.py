@@ -33,14 +33,13 @@ def run_recipe(out: Path, *overrides: str) -> subprocess.CompletedProcess:
 
 def recipe_modules():
     sys.path.insert(0, str(ROOT / "recipes"))
-    import opere_mc_td
     import opere_mc_td_utils
 
-    return opere_mc_td, opere_mc_td_utils
+    return opere_mc_td_utils
 
 
 def stored(out: Path, seed: int, split: str):
-    return load_dataset(out / "runs" / "room" / f"seed_{seed}" / split / "dataset").storage[:]
+    return load_dataset(out / "runs" / "room" / f"seed_{seed}" / f"{split}_site" / "dataset").storage[:]
 
 
 def first_episodes(data, n: int):
@@ -58,13 +57,13 @@ def small_run(tmp_path_factory) -> Path:
 
 def test_first_missions_are_the_defaults_missions(small_run: Path, tmp_path: Path) -> None:
     """The study's first 2 behaviour missions at site 5 are the default recipe's, simulated by its own code with 2."""
-    opere_mc_td, utils = recipe_modules()
+    utils = recipe_modules()
     base = OmegaConf.load(ROOT / "recipes" / "opere_mc_td.yaml")
     cfg = OmegaConf.merge(base, OmegaConf.load(ROOT / "recipes" / "preset" / "default.yaml"),
                           OmegaConf.from_dotlist([o for o in SMALL if o.startswith("site.")] + ["site.behaviour_missions=2",
                                                                                                 "progress=false"]))
     folder = utils.RunFolder(tmp_path / "default", "room", 5)
-    default = opere_mc_td.datasets(cfg, folder, utils.run_layout(cfg, "room", 5), TargetPolicy())["train"]
+    default = utils.datasets(cfg, folder, utils.run_layout(cfg, "room", 5), TargetPolicy())["train"]
     study = first_episodes(stored(small_run, 5, "train"), 2)
     assert study.shape == default.shape and len(torch.unique(stored(small_run, 5, "train").get(keys.EPISODE))) == 3
     for key in (keys.PIXELS, keys.MAP_IMAGE, keys.ACTION, keys.MC_RETURN, keys.STEP):
