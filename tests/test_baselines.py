@@ -21,8 +21,9 @@ from opere_rl.objectives import (
     masked_log_probs,
     write_action_log_prob,
 )
-from opere_rl.ope import estimate
+from opere_rl.ope import estimate, tabular
 from opere_rl.ope.neural import NeuralTraining
+from tests.finite_mdp import HORIZON, N_ACTIONS, N_STATES, logged_episodes, random_mdp
 from tests.test_ope import MDPS, POLICIES, exact_value, sample_episodes, target_module
 
 B, K = 6, 4
@@ -359,6 +360,70 @@ def test_dice_ends_where_no_time_is_left_and_without_an_end_has_no_saddle_point(
     assert (ends > 0).any()
     base, up = shifted(timed, 0.0), shifted(timed, 5.0)
     assert not torch.allclose(up["loss_zeta"], base["loss_zeta"])
+
+
+def finite_horizon_cell_steps(episodes: int, seed: int) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+    """Behaviour missions of :mod:`tests.finite_mdp` (γ = 1, horizon 10, ends truncated with no time left) as
+    DICELoss reads them, the observation a one-hot of the cell (τ, s) (τ the time left, 0 after the end); and
+    the cells, actions and the empirical MDP over the cells, its terminal transitions those that end the mission."""
+    mdp = random_mdp(0)
+    data, states = logged_episodes(mdp, episodes, seed=seed)
+    n_cells = (HORIZON + 1) * N_STATES
+    next_states = data["next", "pixels"][:, :, 0, 0].argmax(-1)
+    time_left = data["time_left"][:, 0].long()
+    cell, next_cell = time_left * N_STATES + states, (time_left - 1) * N_STATES + next_states
+    policy = torch.as_tensor(mdp.target, dtype=torch.float32)
+    n = len(cell)
+    steps = TensorDict(
+        observation=nn.functional.one_hot(cell, n_cells).float(), action=data["action"], step=data["step"],
+        target=TensorDict(action_probs=policy[states], batch_size=[n]),
+        next=TensorDict(
+            observation=nn.functional.one_hot(next_cell, n_cells).float(), reward=data["next", "reward"],
+            done=data["next", "done"], terminated=data["next", "terminated"], time_left=data["next", "time_left"],
+            target=TensorDict(action_probs=policy[next_states], batch_size=[n]), batch_size=[n],
+        ),
+        batch_size=[n],
+    )
+    model = tabular.empirical_mdp(cell, data["action"], data["next", "reward"][:, 0], next_cell, time_left == 1,
+                                  data["step"] == 0, torch.ones(1, n, dtype=torch.float64), n_cells, N_ACTIONS)
+    cell_policy = policy[torch.arange(n_cells) % N_STATES].double()
+    return steps, {"cell": cell, "action": data["action"], "model": model, "policy": cell_policy}
+
+
+def test_primal_dice_on_a_finite_horizon_mdp_reaches_the_exact_saddle_point_and_how_slowly() -> None:
+    """The recipe's DICE setting (primal, γ = 1, the end where no time is left) with ν and ζ tabular over the
+    cells (τ, s): full-batch gradient descent–ascent on DICELoss reaches the saddle point of the linear solve,
+    ν = Q^π of the empirical MDP (Σ_a π ν = tabular FQE's V) and ζ = :func:`tabular.dice_saddle_point`'s, to
+    1 % of the value range and of ζ's largest value. It needs 10,000 steps at the largest stable step
+    (lr 10; lr 20 diverges): after 1,000 the values are still off by more than the value range. So the
+    saddle is right, and reaching it takes orders of magnitude more steps than the recipe's budget
+    (measured: 1,000 steps 5.8 (range 5.1), 3,000 1.7, 10,000 0.025, 20,000 0.0007)."""
+    steps, tab = finite_horizon_cell_steps(60, seed=3)
+    q = tabular.tabular_fqe(tab["model"], tab["policy"], 1.0)[0]
+    exact_v = (q * tab["policy"]).sum(-1)[tab["cell"]]
+    settings = {k: v for k, v in DICE_VARIANTS["primal"].items() if k != "positive_zeta"}
+    exact_zeta = tabular.dice_saddle_point(tab["model"], tab["policy"], 1.0, **settings).zeta[0][tab["cell"], tab["action"]]
+    n_cells = steps["observation"].shape[-1]
+    nu, zeta = (TensorDictModule(nn.Linear(n_cells, N_ACTIONS, bias=False), in_keys=["observation"], out_keys=[key])
+                for key in ("nu", "zeta"))
+    for module in (nu, zeta):
+        nn.init.zeros_(module.module.weight)
+    loss = DICELoss(nu, zeta, gamma=1.0, **DICE_VARIANTS["primal"])
+    loss.fit_first_step_share(steps)
+    optimiser = torch.optim.SGD(loss.parameters(), lr=10.0)
+    errors = {}
+    for step in range(1, 10_001):
+        out = loss(steps)
+        optimiser.zero_grad()
+        (out["loss_nu"] + out["loss_zeta"] + out["loss_lambda"]).backward()
+        optimiser.step()
+        if step in (1_000, 10_000):
+            with torch.no_grad():
+                errors[step] = (float((loss.state_value(steps)[:, 0].double() - exact_v).abs().max()),
+                                float((loss.correction(steps)[:, 0].double() - exact_zeta).abs().max()))
+    value_range = float(exact_v.max() - exact_v.min())
+    assert errors[10_000][0] < 0.01 * value_range and errors[10_000][1] < 0.01 * float(exact_zeta.abs().max())
+    assert errors[1_000][0] > value_range  # far from it at a thousand steps
 
 
 def test_dice_loss_terms_by_hand() -> None:
