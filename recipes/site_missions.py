@@ -17,8 +17,13 @@ but the counts is the default's.
 Reported per environment and count: each predictor's test NRMSE (pooled over
 a site's test missions, the mean over sites) and its gain over Time-only,
 1 − MSE / MSE(Time-only), with 95 % bootstrap intervals over sites, then
-their test missions (a verdict needs 2 sites). Writes ``results.json``,
-``results.md`` and ``figures/site_missions.png`` to ``output_dir``.
+their test missions (a verdict needs 2 sites). Also Ours' test gain after
+each epoch it ran (``epoch_gains`` per site) and their best per site averaged
+(``best_epoch_gain``): what an epoch chosen on the test missions themselves
+would give, an upper bound on any better epoch choice and no result (no
+choice reads the test; ``train.patience=null`` runs every epoch). Writes
+``results.json``, ``results.md`` and ``figures/site_missions.png`` to
+``output_dir``.
 """
 
 from __future__ import annotations
@@ -76,15 +81,18 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
     sets = site_data(cfg, env_name, seed, Path(cfg.output_dir) / "runs" / env_name / f"seed_{seed}")
     test, m = sets["test"], cfg.model
     out = {"truth": test.get(keys.MC_RETURN)[:, 0].clone(), "episode": test.get(keys.EPISODE)[:].clone(),
-           "predictions": {}, "curves": {}}
+           "predictions": {}, "curves": {}, "epoch_predictions": {}}
     data_seconds = time.perf_counter() - started
     seed_models = stage_seed(env_name, seed, "models")  # the default's: Ours' initialisation and batches
     for n in cfg.counts:
         train = first_missions(sets["train"], n)
         value = make_value_ensemble(m.members, horizon=sets["horizon"] if m.time_left else None, hidden=m.hidden,
                                     pretrained=m.pretrained, seed=seed_models)
-        out["curves"][n] = train_mc(value, train, budget(cfg.train), seed_models, None, f"Ours ({n} missions)",
+        after_epoch = []  # Ours' test predictions after each epoch: for the upper bound only, no choice reads them
+        record = lambda epoch, losses: after_epoch.append(ensemble_predictions(value, test)["value"])  # noqa: E731
+        out["curves"][n] = train_mc(value, train, budget(cfg.train), seed_models, record, f"Ours ({n} missions)",
                                     sets["validation"], cfg.train.patience)
+        out["epoch_predictions"][n] = after_epoch
         baselines = fit_baselines(train, pose=True)
         out["predictions"][n] = {"Ours": ensemble_predictions(value, test)["value"],
                                  **{name: baselines[name].predict(test).float() for name in PREDICTORS[1:]}}
@@ -92,11 +100,19 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
     return out
 
 
-def mission_errors(run: dict, n: int, name: str) -> list[tuple[float, float]]:
-    """Per test mission of ``run``: (``name``'s summed squared error at count ``n``, Time-only's)."""
+def mission_errors(run: dict, n: int, name: str, predicted: torch.Tensor | None = None) -> list[tuple[float, float]]:
+    """Per test mission of ``run``: (``name``'s summed squared error at count ``n``, or that of ``predicted`` [T]
+    where given; Time-only's)."""
     episode, truth, predictions = run["episode"], run["truth"].double(), run["predictions"][n]
-    squared = lambda key, rows: float(((predictions[key][rows].double() - truth[rows]) ** 2).sum())
-    return [(squared(name, episode == e), squared(TIME_ONLY, episode == e)) for e in torch.unique(episode)]
+    predicted = predictions[name] if predicted is None else predicted
+    squared = lambda values, rows: float(((values[rows].double() - truth[rows]) ** 2).sum())
+    return [(squared(predicted, episode == e), squared(predictions[TIME_ONLY], episode == e)) for e in torch.unique(episode)]
+
+
+def epoch_gains(run: dict, n: int) -> list[float]:
+    """Ours' test gain over Time-only at count ``n`` after each epoch run, from epoch 0 (b(τ) alone, which at a
+    site is Time-only's prediction: 0)."""
+    return [0.0, *(gain(mission_errors(run, n, "Ours", predicted)) for predicted in run["epoch_predictions"][n])]
 
 
 def summary(cfg: DictConfig, runs: list[dict]) -> dict:
@@ -116,6 +132,8 @@ def summary(cfg: DictConfig, runs: list[dict]) -> dict:
                 "verdict": claim_verdict(ci if len(runs) >= MIN_SEEDS_FOR_A_VERDICT else None, lower_is_better=False),
             }
         table[n]["Ours"]["epochs"] = [int(torch.tensor(run["curves"][n]).argmin()) for run in runs]
+        table[n]["Ours"]["epoch_gains"] = [epoch_gains(run, n) for run in runs]
+        table[n]["Ours"]["best_epoch_gain"] = sum(max(g) for g in table[n]["Ours"]["epoch_gains"]) / len(runs)
     return table
 
 
@@ -143,6 +161,8 @@ def markdown(cfg: DictConfig, results: dict[str, dict]) -> str:
                 cells.append(cell)
             lines.append(f"| {env_name} | {name} | " + " | ".join(cells) + " |")
         lines.append(f"| {env_name} | Ours' epochs | " + " | ".join(str(table[n]["Ours"]["epochs"]) for n in counts) + " |")
+        lines.append(f"| {env_name} | Ours at the test's best epoch (a bound, not a result) | "
+                     + " | ".join(f"{100 * table[n]['Ours']['best_epoch_gain']:+.1f} %" for n in counts) + " |")
     return "\n".join(lines + [""])
 
 
