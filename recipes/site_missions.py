@@ -89,7 +89,10 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
         value = make_value_ensemble(m.members, horizon=sets["horizon"] if m.time_left else None, hidden=m.hidden,
                                     pretrained=m.pretrained, seed=seed_models)
         after_epoch = []  # Ours' test predictions after each epoch: for the upper bound only, no choice reads them
-        record = lambda epoch, losses: after_epoch.append(ensemble_predictions(value, test)["value"])  # noqa: E731
+
+        def record(epoch: int, losses: dict[str, float]) -> None:
+            after_epoch.append(ensemble_predictions(value, test)["value"])
+
         out["curves"][n] = train_mc(value, train, budget(cfg.train), seed_models, record, f"Ours ({n} missions)",
                                     sets["validation"], cfg.train.patience)
         out["epoch_predictions"][n] = after_epoch

@@ -397,7 +397,8 @@ def test_primal_dice_on_a_finite_horizon_mdp_reaches_the_exact_saddle_point_and_
     1 % of the value range and of ζ's largest value. It needs 10,000 steps at the largest stable step
     (lr 10; lr 20 diverges): after 1,000 the values are still off by more than the value range. So the
     saddle is right, and reaching it takes orders of magnitude more steps than the recipe's budget
-    (measured: 1,000 steps 5.8 (range 5.1), 3,000 1.7, 10,000 0.025, 20,000 0.0007)."""
+    (measured, largest |Σ_a π ν − V|: 5.8 after 1,000 steps, 1.7 after 3,000, 0.025 after 10,000, 0.0007 after
+    20,000, for a value range of 5.0; ζ's largest value 284)."""
     steps, tab = finite_horizon_cell_steps(60, seed=3)
     q = tabular.tabular_fqe(tab["model"], tab["policy"], 1.0)[0]
     exact_v = (q * tab["policy"]).sum(-1)[tab["cell"]]

@@ -183,10 +183,11 @@ def test_bestdice_policy_value_and_its_normaliser(cheap_encoders) -> None:
                    "lr 1e-4; at lr 1e-3 19 % after one epoch, then 31-1008 % over 40 epochs, and with α_Q = 0.1 31-2238 %: "
                    "ζ's objective is linear (α_ζ = 0), and the swings grow. Also measured: Adam with ν and ζ at separate "
                    "rates (ζ 10 or 100 × slower), optimistic Adam, extragradient Adam, a proximal term on ζ: lowest 11 % "
-                   "(optimistic Adam at lr 1e-4, epoch 8), none settling (41-1192 % at epoch 40). The saddle point is right and the gradient field is slow: with ν and ζ tabular "
-                   "over (τ, s), full-batch descent-ascent on this loss reaches the linear solve's saddle only after "
-                   "10,000 steps at its largest stable step (test_baselines' finite-horizon DICE test), against the "
-                   "1,080 minibatch steps here; FQE's network on these same episodes gets within 4.5 %")
+                   "(optimistic Adam at lr 1e-4, epoch 8), none settling (41-1192 % at epoch 40). The saddle point is "
+                   "right and the gradient field slow: with ν and ζ tabular over (τ, s), full-batch descent-ascent on "
+                   "this loss reaches the linear solve's saddle only after 10,000 steps at its largest stable step "
+                   "(test_baselines' finite-horizon DICE test), against the 1,140 minibatch steps here; FQE's network "
+                   "on these same episodes gets within 4.5 %")
 def test_primal_dice_per_state_values(cheap_encoders) -> None:
     """The primal-regularised DICE (the recipe's per-state column): Σ_a π ν within 5 % of the value range of V^π
     at every logged (τ, s)."""
