@@ -40,7 +40,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from opere_mc_td_utils import RunFolder, budget, datasets, ensemble_predictions, run_layout, stage_seed, train_mc
+from opere_mc_td_utils import (
+    RunFolder, budget, datasets, ensemble_predictions, fit_output_units, run_layout, stage_seed, train_mc,
+)
 from opere_rl import keys
 from opere_rl.atomic import write_results
 from opere_rl.data import episodes_of
@@ -88,7 +90,10 @@ def site_run(config: dict, env_name: str, seed: int) -> dict:
         train = first_missions(sets["train"], n)
         value = make_value_ensemble(m.members, horizon=sets["horizon"] if m.time_left else None, hidden=m.hidden,
                                     pretrained=m.pretrained, seed=seed_models)
-        after_epoch = []  # Ours' test predictions after each epoch: for the upper bound only, no choice reads them
+        # Ours' test predictions after each epoch, from epoch 0 (train_mc's first step, then untrained: b(τ) alone
+        # in the finite-horizon default), for the upper bound only: no choice reads them
+        fit_output_units(value, train)
+        after_epoch = [ensemble_predictions(value, test)["value"]]
 
         def record(epoch: int, losses: dict[str, float]) -> None:
             after_epoch.append(ensemble_predictions(value, test)["value"])
@@ -113,9 +118,9 @@ def mission_errors(run: dict, n: int, name: str, predicted: torch.Tensor | None 
 
 
 def epoch_gains(run: dict, n: int) -> list[float]:
-    """Ours' test gain over Time-only at count ``n`` after each epoch run, from epoch 0 (b(τ) alone, which at a
-    site is Time-only's prediction: 0)."""
-    return [0.0, *(gain(mission_errors(run, n, "Ours", predicted)) for predicted in run["epoch_predictions"][n])]
+    """Ours' test gain over Time-only at count ``n`` after each epoch run, from epoch 0 (before training; in the
+    finite-horizon default b(τ) alone, which at a site predicts what Time-only does: 0 up to rounding)."""
+    return [gain(mission_errors(run, n, "Ours", predicted)) for predicted in run["epoch_predictions"][n]]
 
 
 def summary(cfg: DictConfig, runs: list[dict]) -> dict:

@@ -90,9 +90,10 @@ def test_baseline_figures_follow_from_the_missions(small_run: Path) -> None:
         low, high = entry["Pose"]["ci"]
         assert low <= high and entry["Pose"]["verdict"] == claim_verdict([low, high], lower_is_better=False)
         assert len(entry["Ours"]["epochs"]) == 2 and all(e in (0, 1) for e in entry["Ours"]["epochs"])
-        # Ours' test gain recorded after each epoch, at the epoch validation chose, is the kept model's gain
+        # Ours' test gain recorded after each epoch, at the epoch validation chose, is the kept model's gain; at
+        # epoch 0 (b(τ) alone, measured before training) it is Time-only's prediction, so its gain is 0
         per_epoch = entry["Ours"]["epoch_gains"]
-        assert [len(g) for g in per_epoch] == [2, 2] and [g[0] for g in per_epoch] == [0.0, 0.0]
+        assert [len(g) for g in per_epoch] == [2, 2] and [g[0] for g in per_epoch] == pytest.approx([0.0, 0.0], abs=1e-6)
         assert sum(g[e] for g, e in zip(per_epoch, entry["Ours"]["epochs"])) / 2 == pytest.approx(entry["Ours"]["gain"], abs=1e-6)
         assert entry["Ours"]["best_epoch_gain"] == pytest.approx(sum(max(g) for g in per_epoch) / 2)
     text = (small_run / "results.md").read_text()
