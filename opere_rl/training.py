@@ -40,6 +40,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
+from opere_rl.data.augment import shift_images
 from opere_rl.data.rows import gather_rows
 from opere_rl.errors import OpereError
 
@@ -53,7 +54,9 @@ class OfflineTraining:
         batch_size: steps per minibatch (the last, smaller batch of an epoch is dropped
             where it would hold a single step: BatchNorm cannot train on one sample).
         lr: Adam's learning rate.
-        weight_decay: Adam's weight decay.
+        weight_decay: Adam's weight decay (an L2 penalty on every trained parameter).
+        image_shift: pad of DrQ's random shift on each batch's images, s and s′ alike
+            (:func:`~opere_rl.data.augment.shift_images`); 0: none. Precise BN sees them unshifted.
         max_grad_norm: clip the gradient norm to this where given.
         precise_bn: recompute BatchNorm statistics over the data after training.
         precise_bn_batch_size: batch size of that pass (large batches: better variance estimates).
@@ -63,13 +66,14 @@ class OfflineTraining:
     batch_size: int = 32
     lr: float = 1e-4
     weight_decay: float = 0.0
+    image_shift: int = 0
     max_grad_norm: float | None = None
     precise_bn: bool = True
     precise_bn_batch_size: int = 256
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
-            raise ValueError(f"need epochs >= 1, batch_size >= 2 and lr > 0, got {self}")
+        if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0 or self.weight_decay < 0 or self.image_shift < 0:
+            raise ValueError(f"need epochs >= 1, batch_size >= 2, lr > 0, weight_decay >= 0 and image_shift >= 0, got {self}")
 
 
 DEVICES = ("cpu", "cuda", "auto")
@@ -233,6 +237,7 @@ def train_offline(
     device = module_device(loss)  # batches go where the loss's parameters are: move the loss to train on a GPU
     optimiser = torch.optim.Adam(params, lr=training.lr, weight_decay=training.weight_decay)
     generator = torch.Generator().manual_seed(int(seed))
+    shifts = torch.Generator().manual_seed(int(seed) + 1)  # its own stream: the batch order stays the seed's
     per_epoch = batches_per_epoch(n // world, batch_size)
     history: list[dict[str, float]] = []
     calibrated = False  # whether the last epoch run ended with a precise-BN pass
@@ -243,7 +248,8 @@ def train_offline(
             order = shard(torch.randperm(n, generator=generator), rank, world)
             sums: dict[str, float] = {}
             for b in range(per_epoch):
-                batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size]).to(device)
+                batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size])
+                batch = shift_images(batch, training.image_shift, shifts).to(device) if training.image_shift else batch.to(device)
                 out = model(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss_"))
                 optimiser.zero_grad(set_to_none=True)

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 import numpy as np
 from opere_mc_td_utils import (
-    CHECKPOINTS, RunFolder, budget, datasets, decision_points,
+    CHECKPOINTS, RunFolder, budget, check_train_config, datasets, decision_points,
     ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
     online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
     target_scale, train_dice, train_fqe, train_is, train_mc,
@@ -304,9 +304,7 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"closed_loop.replan_every must be an integer >= 1, got {cfg.closed_loop.replan_every}", "closed_loop.replan_every")
     if not 0 <= cfg.online.min_gain < 1:
         raise OpereError(f"online.min_gain must be in [0, 1), got {cfg.online.min_gain}", "online.min_gain")
-    patience = cfg.train.patience
-    if patience is not None and (not isinstance(patience, int) or patience < 1):
-        raise OpereError(f"train.patience must be null (no early stop) or an integer >= 1, got {patience}", "train.patience")
+    check_train_config(cfg.train)
 
 
 @hydra.main(config_path=".", config_name="opere_mc_td", version_base=None)

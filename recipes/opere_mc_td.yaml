@@ -59,6 +59,8 @@ train:
   patience: 2        # stop once this many epochs in a row do not beat the best validation NRMSE
   batch_size: 32
   lr: 1.0e-3
+  weight_decay: 0.0  # Adam's L2 penalty on every trained parameter
+  image_shift: 0     # DrQ's random shift of every training batch's images by up to this many pixels (0: none)
 
 online:              # every lr × trainable × anchor × lmbda is tried on the validation worlds; the lowest NRMSE is used
   min_gain: 0.05     # ... but adaptation only where it beats none by this relative margin (fixed a priori, not tuned)

@@ -387,8 +387,21 @@ def make_scorers(models: dict, target: CandidatePolicy, stride_m: float) -> dict
     }
 
 
+def check_train_config(train_cfg) -> None:
+    """The ``train`` settings :func:`budget` and the epoch choice read, or an OpereError naming the bad one."""
+    patience = train_cfg.patience
+    if patience is not None and (not isinstance(patience, int) or patience < 1):
+        raise OpereError(f"train.patience must be null (no early stop) or an integer >= 1, got {patience}", "train.patience")
+    if not isinstance(train_cfg.weight_decay, (int, float)) or train_cfg.weight_decay < 0:
+        raise OpereError(f"train.weight_decay must be a number >= 0, got {train_cfg.weight_decay}", "train.weight_decay")
+    if not isinstance(train_cfg.image_shift, int) or train_cfg.image_shift < 0:
+        raise OpereError(f"train.image_shift must be an integer >= 0 (pixels; 0: no shift), got {train_cfg.image_shift}",
+                         "train.image_shift")
+
+
 def budget(train_cfg) -> OfflineTraining:
-    return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr)
+    return OfflineTraining(epochs=train_cfg.epochs, batch_size=train_cfg.batch_size, lr=train_cfg.lr,
+                           weight_decay=train_cfg.weight_decay, image_shift=train_cfg.image_shift)
 
 
 # ---- data ----------------------------------------------------------------------------------

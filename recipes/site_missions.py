@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from opere_mc_td_utils import (
-    RunFolder, budget, datasets, ensemble_predictions, fit_output_units, run_layout, stage_seed, train_mc,
+    RunFolder, budget, check_train_config, datasets, ensemble_predictions, fit_output_units, run_layout, stage_seed, train_mc,
 )
 from opere_rl import keys
 from opere_rl.atomic import write_results
@@ -182,6 +182,7 @@ def check_config(cfg: DictConfig) -> None:
     site = cfg.site
     if min(cfg.num_seeds, cfg.workers, cfg.threads, site.validation_missions, site.test_missions) < 1:
         raise OpereError("num_seeds, workers, threads, site.validation_missions and site.test_missions must be >= 1", "config")
+    check_train_config(cfg.train)
 
 
 def run(cfg: DictConfig) -> None:

@@ -242,6 +242,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
 @pytest.mark.parametrize("override", [
     "online.lmbda=[1.5]", "online.lmbda=[]", "online.window=1", "online.min_gain=1.0", "online.anchor=[-1.0]",
     "online.trainable=[encoders]", "online.lr=[-0.1]", "closed_loop.replan_every=0", "train.patience=0",
+    "train.weight_decay=-0.01", "train.image_shift=-2", "train.image_shift=1.5",
 ])
 def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
     """check_config (what the recipe runs before anything else) on the recipe's YAML with one bad override."""
@@ -270,3 +271,16 @@ def test_runs_under_torchrun_with_two_ranks(tmp_path: Path) -> None:
     assert sorted(p.name for p in (out / "runs" / "cave" / "seed_0" / "checkpoints").iterdir()) == [
         "dice.pt", "fqe.pt", "is.pt", "ours.pt", "single.pt", "validation_curves.json"]
     assert result.stdout.count("results in") == 1  # only rank 0 reports
+
+
+def test_every_estimators_training_budget_is_the_train_settings() -> None:
+    """budget() (what Ours, the single network, IS, FQE and DICE all train under) carries every train.* setting."""
+    from omegaconf import OmegaConf
+
+    from opere_mc_td_utils import budget
+    from opere_rl.training import OfflineTraining
+
+    overrides = ["train.epochs=3", "train.batch_size=16", "train.lr=5e-4", "train.weight_decay=0.01", "train.image_shift=2"]
+    cfg = OmegaConf.merge(OmegaConf.load(RECIPE.with_suffix(".yaml")), OmegaConf.from_dotlist(overrides))
+    assert budget(cfg.train) == OfflineTraining(epochs=3, batch_size=16, lr=5e-4, weight_decay=0.01, image_shift=2)
+    assert budget(OmegaConf.load(RECIPE.with_suffix(".yaml")).train) == OfflineTraining(epochs=6, batch_size=32, lr=1e-3)

@@ -101,9 +101,12 @@ def test_baseline_figures_follow_from_the_missions(small_run: Path) -> None:
     assert (small_run / "figures" / "site_missions.png").stat().st_size > 10_000
 
 
-def test_bad_counts_are_one_line_and_exit_2(tmp_path: Path) -> None:
-    result = run_recipe(tmp_path / "bad", "counts=[3,2]")
+@pytest.mark.parametrize("override, line", [
+    ("counts=[3,2]", "counts: counts must be increasing mission counts >= 2, got [3, 2]"),
+    ("train.image_shift=-1", "train.image_shift: train.image_shift must be an integer >= 0 (pixels; 0: no shift), got -1"),
+])
+def test_bad_settings_are_one_line_and_exit_2(tmp_path: Path, override: str, line: str) -> None:
+    result = run_recipe(tmp_path / "bad", override)
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        "site_missions: error: counts: counts must be increasing mission counts >= 2, got [3, 2]"]
+    assert result.stderr.strip().splitlines() == [f"site_missions: error: {line}"]
     assert not (tmp_path / "bad" / "results.json").exists() and not (tmp_path / "bad" / "runs").exists()

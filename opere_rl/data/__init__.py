@@ -1,5 +1,7 @@
 """The offline dataset: memmap-backed TorchRL replay buffers of whole episodes, splits, samplers,
-and reading their rows without keeping them mapped, and the time left in a mission."""
+reading their rows without keeping them mapped, the time left in a mission, and random image shifts for training."""
+
+from opere_rl.data.augment import random_shift, shift_images
 
 from opere_rl.data.dataset import (
     build_dataset,
@@ -21,8 +23,10 @@ __all__ = [
     "episodes_of",
     "gather_rows",
     "load_dataset",
+    "random_shift",
     "read_meta",
     "select_episodes",
+    "shift_images",
     "slice_sampler",
     "split_episodes",
     "time_left",
