@@ -60,7 +60,9 @@ train:
   batch_size: 32
   lr: 1.0e-3
   weight_decay: 0.0  # Adam's L2 penalty on every trained parameter
-  image_shift: 0     # DrQ's random shift of every training batch's images by up to this many pixels (0: none)
+  image_shift: 2     # DrQ's random shift of every training batch's images by up to this many pixels (0: none). Chosen on
+                     # probe sites 5 and 6 (no run's site; recipes/site_missions.py counts=[12] train.patience=null):
+                     # Ours' validation-chosen test gain over Time-only +3.2 % with 2, +2.8 % with 4, -0.5 % with 0
 
 online:              # every lr × trainable × anchor × lmbda is tried on the validation worlds; the lowest NRMSE is used
   min_gain: 0.05     # ... but adaptation only where it beats none by this relative margin (fixed a priori, not tuned)
