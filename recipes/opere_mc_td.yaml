@@ -1,7 +1,7 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
 # protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
-# missions. The full default took 40-47 min on the project's 2-core CPU (commits b5d2564, 1609933; 25 min at e181822 on a faster
-# day of that host), 5-8 min per (environment, site) run, two at a time (see docs/report.md).
+# missions. The full default took 32 min on the project's 2-core CPU (commit 6e80992; 40-47 min at b5d2564 and 1609933 on
+# slower days of that host), 4-6 min per (environment, site) run, two at a time (see docs/report.md).
 # protocol=transfer took 11.4 min (95-124 s per run, commit b2198ab). `preset=paper` is the paper's scale.
 defaults:
   - _self_
