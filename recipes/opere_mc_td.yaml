@@ -2,7 +2,7 @@
 # protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
 # missions. The full default took 32 min on the project's 2-core CPU (commit 6e80992; 40-47 min at b5d2564 and 1609933 on
 # slower days of that host), 4-6 min per (environment, site) run, two at a time (see docs/report.md).
-# protocol=transfer took 11.4 min (95-124 s per run, commit b2198ab). `preset=paper` is the paper's scale.
+# protocol=transfer took 15.7 min (114-176 s per run, commit b8091df). `preset=paper` is the paper's scale.
 defaults:
   - _self_
   - preset: default
