@@ -283,4 +283,4 @@ def test_every_estimators_training_budget_is_the_train_settings() -> None:
     overrides = ["train.epochs=3", "train.batch_size=16", "train.lr=5e-4", "train.weight_decay=0.01", "train.image_shift=2"]
     cfg = OmegaConf.merge(OmegaConf.load(RECIPE.with_suffix(".yaml")), OmegaConf.from_dotlist(overrides))
     assert budget(cfg.train) == OfflineTraining(epochs=3, batch_size=16, lr=5e-4, weight_decay=0.01, image_shift=2)
-    assert budget(OmegaConf.load(RECIPE.with_suffix(".yaml")).train) == OfflineTraining(epochs=6, batch_size=32, lr=1e-3)
+    assert budget(OmegaConf.load(RECIPE.with_suffix(".yaml")).train) == OfflineTraining(epochs=6, batch_size=32, lr=1e-3, image_shift=2)
