@@ -249,7 +249,9 @@ def train_offline(
             sums: dict[str, float] = {}
             for b in range(per_epoch):
                 batch = gather_rows(data, order[b * batch_size : (b + 1) * batch_size])
-                batch = shift_images(batch, training.image_shift, shifts).to(device) if training.image_shift else batch.to(device)
+                if training.image_shift:
+                    batch = shift_images(batch, training.image_shift, shifts)
+                batch = batch.to(device)
                 out = model(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss_"))
                 optimiser.zero_grad(set_to_none=True)
