@@ -5,7 +5,8 @@ two finite-horizon members, each with a camera and a map MobileNetV3-Small),
 on one torch thread as each recipe worker and the online adapter run:
 
 - ``train``: samples/s of one Monte-Carlo Adam step (``MCValueLoss``, batch
-  ``--batch``, train mode) at 32 and 64 px;
+  ``--batch``, train mode; the offline loop's Adam at each revision:
+  ``opere_rl.training.adam``, fused, where it exists) at 32 and 64 px;
 - ``predict``: samples/s of batch inference (eval mode, ``no_grad``, batch 64)
   over a dataset at 32 and 64 px;
 - ``online``: latency of ``OnlineTDAdapter.step`` on one transition at 32 and 64 px,
@@ -46,6 +47,10 @@ from tensordict import TensorDict
 from opere_rl.modules import make_value_ensemble
 from opere_rl.objectives import MCValueLoss
 from opere_rl.online import OnlineTDAdapter
+try:  # the offline loop's optimiser at this revision: fused Adam where the library has it, else torch's default
+    from opere_rl.training import adam
+except ImportError:
+    adam = torch.optim.Adam
 
 batch, steps = int(sys.argv[1]), int(sys.argv[2])
 HORIZON = 100
@@ -70,7 +75,7 @@ out = {}
 for px in (32, 64):
     value = ensemble().train()
     loss = MCValueLoss(value)
-    optimiser = torch.optim.Adam(value.parameters(), lr=1e-3)
+    optimiser = adam(list(value.parameters()), lr=1e-3)
     data = TensorDict(**state((batch,), px), mc_return=torch.randn(batch, 1) * 10 + 50, batch_size=[batch])
     def train_step():
         optimiser.zero_grad()

@@ -242,7 +242,8 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
 @pytest.mark.parametrize("override", [
     "online.lmbda=[1.5]", "online.lmbda=[]", "online.window=1", "online.min_gain=1.0", "online.anchor=[-1.0]",
     "online.trainable=[encoders]", "online.lr=[-0.1]", "closed_loop.replan_every=0", "train.patience=0",
-    "train.weight_decay=-0.01", "train.image_shift=-2", "train.image_shift=1.5",
+    "train.weight_decay=-0.01", "train.image_shift=-2", "train.image_shift=1.5", "train.image_shift=true",
+    "train.patience=true", "train.weight_decay=true",
 ])
 def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
     """check_config (what the recipe runs before anything else) on the recipe's YAML with one bad override."""

@@ -13,7 +13,7 @@ from torch import nn
 
 from opere_rl.modules import CandidateScoreNet, DualEncoderValueNet, MinEnsembleValue, OutputScale, set_output_scale, squash_features
 from opere_rl.objectives import MCValueLoss
-from opere_rl.training import OfflineTraining, batches_per_epoch, recalibrate_batchnorm, train_choosing_epoch, train_offline
+from opere_rl.training import OfflineTraining, adam, batches_per_epoch, recalibrate_batchnorm, train_choosing_epoch, train_offline
 
 
 def regression_data(n: int = 256) -> tuple[TensorDict, torch.Tensor]:
@@ -21,6 +21,27 @@ def regression_data(n: int = 256) -> tuple[TensorDict, torch.Tensor]:
     x = torch.randn(n, 3, generator=g)
     y = x @ torch.tensor([1.5, -2.0, 0.5]) + 3.0 + 0.1 * torch.randn(n, generator=g)
     return TensorDict(observation=x, mc_return=y[:, None], batch_size=[n]), y
+
+
+def test_adam_is_fused_on_the_cpu_and_steps_as_torchs_own_adam() -> None:
+    """The fused Adam the loop uses against torch's default (for-loop) Adam: the same weights after 20
+    steps with weight decay, up to float rounding."""
+    torch.manual_seed(0)
+    nets = [nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 1)) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    start = copy.deepcopy(nets[0].state_dict())
+    optimisers = [adam(list(nets[0].parameters()), lr=1e-2, weight_decay=0.01),
+                  torch.optim.Adam(nets[1].parameters(), lr=1e-2, weight_decay=0.01)]
+    assert optimisers[0].defaults["fused"] and not optimisers[1].defaults["fused"]
+    x, y = torch.randn(64, 5), torch.randn(64, 1)
+    for _ in range(20):
+        for net, optimiser in zip(nets, optimisers):
+            optimiser.zero_grad()
+            (net(x) - y).square().mean().backward()
+            optimiser.step()
+    for p, q in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert all((p - start[name]).abs().max() > 1e-2 for name, p in nets[0].state_dict().items())  # 20 steps moved every tensor
 
 
 def test_mc_training_reaches_least_squares() -> None:

@@ -13,6 +13,7 @@ the ``features.*`` entries are used).
 
 from __future__ import annotations
 
+import functools
 from os import PathLike
 from pathlib import Path
 
@@ -56,28 +57,77 @@ def reachable_taps(size: int, kernel: int, stride: int, padding: int) -> tuple[i
     return max(0, padding - (out - 1) * stride), min(kernel - 1, padding + size - 1)
 
 
+def dense_depthwise_pays(batch: int, height: int, width: int, kernel: tuple[int, int], backward: bool) -> bool:
+    """Whether a depthwise convolution of ``batch`` maps ``height`` × ``width`` runs faster as each channel's dense
+    matrix (:func:`tap_selector`) than as oneDNN's convolution on one CPU thread, forward alone or (``backward``)
+    with its backward pass. oneDNN's forward pass is fast, its backward pass slow on small maps, with 5 × 5
+    kernels most of all. Measured on MobileNetV3-Small's layers at 32 and 64 px (``benchmarks/bench_depthwise.py``):
+
+    - maps of at most 4 pixels: the matrix always (forward and backward 3.5–27 × at batch 1–64; forward
+      alone 0.9–71 ×);
+    - with a backward pass and 5 × 5 or larger kernels, maps of at most 16 pixels from batch 2 (1.5–14 ×;
+      0.6–1.4 × at batch 1) and of at most 64 pixels from batch 8 (3.5–4.2 × at 8 × 8, batch 32–64);
+    - otherwise the convolution (the matrix 0.02–0.7 × there, and forward alone 0.2–0.9 × on the 16- and
+      64-pixel maps).
+    """
+    pixels, taps = height * width, kernel[0] * kernel[1]
+    if pixels <= 4:
+        return True
+    return backward and taps >= 25 and ((batch >= 2 and pixels <= 16) or (batch >= 8 and pixels <= 64))
+
+
+@functools.lru_cache(maxsize=64)
+def tap_selector(height: int, width: int, kernel: tuple[int, int], stride: tuple[int, int], padding: tuple[int, int],
+                 dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """One-hot ``[kh·kw, Ho·Wo·H·W]``: entry (tap, (o, i)) is 1 where kernel tap ``tap`` multiplies input pixel i
+    for output pixel o of a zero-padded convolution of an ``height`` × ``width`` map, so that a depthwise
+    weight ``[C, kh·kw]`` times it is each channel's dense ``[Ho·Wo, H·W]`` matrix."""
+    (kh, kw), (sh, sw), (ph, pw) = kernel, stride, padding
+    out_h, out_w = (height + 2 * ph - kh) // sh + 1, (width + 2 * pw - kw) // sw + 1
+    with torch.inference_mode(False):  # cached: an ordinary tensor, usable by autograd wherever it was first made
+        row_tap = torch.arange(height)[None, :] - sh * torch.arange(out_h)[:, None] + ph  # [Ho, H]
+        col_tap = torch.arange(width)[None, :] - sw * torch.arange(out_w)[:, None] + pw  # [Wo, W]
+        tap = row_tap[:, None, :, None] * kw + col_tap[None, :, None, :]  # [Ho, Wo, H, W]
+        valid = ((row_tap >= 0) & (row_tap < kh))[:, None, :, None] & ((col_tap >= 0) & (col_tap < kw))[None, :, None, :]
+        selector = torch.zeros(kh * kw, tap.numel(), dtype=dtype)
+        selector[tap[valid], torch.arange(tap.numel()).reshape(tap.shape)[valid]] = 1.0
+        return selector.to(device)
+
+
 def depthwise_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: tuple[int, int],
                      padding: tuple[int, int], dilation: tuple[int, int], groups: int) -> torch.Tensor:
-    """``F.conv2d`` of a zero-padded depthwise convolution, as the per-channel product it is where one kernel
-    tap alone meets the input ``[N, C, H, W]`` (stride 1): the other taps only ever see padding."""
+    """``F.conv2d`` of a zero-padded depthwise convolution (dilation 1) of ``x`` ``[N, C, H, W]``, computed as
+    what it is on a small map: the per-channel product where one kernel tap alone meets the input (stride
+    1: the other taps only ever see padding), else, where it is faster (:func:`dense_depthwise_pays`),
+    each channel's dense ``[Ho·Wo, H·W]`` matrix (:func:`tap_selector`) applied to its pixels."""
+    (kh, kw), (height, width) = weight.shape[-2:], x.shape[-2:]
     if stride == (1, 1):
-        (kh, kw), (ph, pw) = weight.shape[-2:], padding
-        top, bottom = reachable_taps(x.shape[-2], kh, 1, ph)
-        left, right = reachable_taps(x.shape[-1], kw, 1, pw)
+        top, bottom = reachable_taps(height, kh, 1, padding[0])
+        left, right = reachable_taps(width, kw, 1, padding[1])
         if top == bottom and left == right:
             y = x * weight[:, 0, top, left].reshape(-1, 1, 1)
             return y if bias is None else y + bias.reshape(-1, 1, 1)
+    out_h, out_w = (height + 2 * padding[0] - kh) // stride[0] + 1, (width + 2 * padding[1] - kw) // stride[1] + 1
+    channels, batch = x.shape[-3], x.shape[0]
+    backward = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    if x.ndim == 4 and dense_depthwise_pays(batch, height, width, (kh, kw), backward):
+        selector = tap_selector(height, width, (kh, kw), tuple(stride), tuple(padding), x.dtype, x.device)
+        matrices = (weight.reshape(channels, kh * kw) @ selector).reshape(channels, out_h * out_w, height * width)
+        y = torch.bmm(matrices, x.reshape(batch, channels, height * width).permute(1, 2, 0))  # [C, Ho·Wo, N]
+        y = y.permute(2, 0, 1).reshape(batch, channels, out_h, out_w)
+        return y if bias is None else y + bias.reshape(-1, 1, 1)
     return F.conv2d(x, weight, bias, stride, padding, dilation, groups)
 
 
 class DepthwiseConv2d(nn.Conv2d):
-    """A zero-padded depthwise ``nn.Conv2d`` (``groups`` = channels) computed as the per-channel product it is
-    where one kernel tap alone meets the input (a map no wider than the padding allows, at stride 1): the
-    same outputs and gradients (the other taps only ever see padding, so theirs are 0), the full
-    ``[C, 1, k, k]`` weight kept. Elsewhere an ordinary convolution.
+    """A zero-padded depthwise ``nn.Conv2d`` (``groups`` = channels) computed by :func:`depthwise_conv2d`: the
+    per-channel product it is where one kernel tap alone meets the input (a map no wider than the padding
+    allows, at stride 1), a dense per-channel matrix on other small maps, elsewhere an ordinary convolution.
+    The same outputs and gradients up to float rounding (exactly, for the product: the other taps only ever
+    see padding, so theirs are 0); the full ``[C, 1, k, k]`` weight kept.
 
-    At 32 px MobileNetV3-Small's last blocks run 5 × 5 depthwise convolutions on 1 × 1 maps, which oneDNN
-    computes at ~100 × the cost of that product (``benchmarks/bench_speed.py``).
+    At 32 px MobileNetV3-Small's last blocks run 5 × 5 depthwise convolutions on 1 × 1 and 2 × 2 maps, which
+    oneDNN computes at 10–100 × the cost of that arithmetic (``benchmarks/bench_speed.py``).
     """
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -114,7 +164,8 @@ class MobileNetV3SmallEncoder(nn.Module):
     faster on CPU (``benchmarks/bench_value.py``) and cannot run under
     ``torch.vmap``, which TorchRL's value estimators apply to the value network.
     Its depthwise convolutions are :class:`DepthwiseConv2d`: the same maths,
-    a product where only the centre tap meets a 1 × 1 map.
+    a product where only the centre tap meets a 1 × 1 map, a small dense
+    matrix on the other small maps.
 
     Examples:
         >>> import torch
