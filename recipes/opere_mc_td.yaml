@@ -1,8 +1,8 @@
 # OPERE end to end on the procedural worlds: `python recipes/opere_mc_td.py [key=value ...]`.
 # protocol=site (the default, the paper's): 3 sites x 4 environments, each site learnt from its own 12 behaviour
-# missions. The full default took 32 min on the project's 2-core CPU (commit 6e80992; 40-47 min at b5d2564 and 1609933 on
-# slower days of that host), 4-6 min per (environment, site) run, two at a time (see docs/report.md).
-# protocol=transfer took 15.7 min (114-176 s per run, commit b8091df). `preset=paper` is the paper's scale.
+# missions. The full default took 30 min on the project's 2-core CPU (commit 8cb5df9; 25-47 min over the days of that
+# host), 4-6 min per (environment, site) run, two at a time (see docs/report.md).
+# protocol=transfer took 15.1 min (113-210 s per run, commit 8cb5df9). `preset=paper` is the paper's scale.
 defaults:
   - _self_
   - preset: default

@@ -127,7 +127,8 @@ class DepthwiseConv2d(nn.Conv2d):
     see padding, so theirs are 0); the full ``[C, 1, k, k]`` weight kept.
 
     At 32 px MobileNetV3-Small's last blocks run 5 × 5 depthwise convolutions on 1 × 1 and 2 × 2 maps, which
-    oneDNN computes at 10–100 × the cost of that arithmetic (``benchmarks/bench_speed.py``).
+    oneDNN computes at 3–100 × the time of the product or the matrix (``benchmarks/bench_depthwise.py``,
+    ``benchmarks/bench_speed.py``).
     """
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
