@@ -7,7 +7,7 @@ online adapter's pass; 32: a training batch; 64: a prediction batch), on one
 torch thread:
 
 - ``conv``: ``F.conv2d`` (groups = channels), forward and backward;
-- ``dense``: each channel's dense matrix (``opere_rl.modules.encoders.tap_selector``), forward and backward;
+- ``dense``: each channel's dense matrix (``opere_rl.modules.encoders.dense_depthwise``), forward and backward;
 - ``forward_conv`` / ``forward_dense``: the forward pass alone, under ``no_grad`` (predictions);
 - the paths :func:`~opere_rl.modules.encoders.depthwise_conv2d` takes there
   with a backward pass (``path``) and forward alone (``forward_path``), by
@@ -37,9 +37,9 @@ from machine import describe_machine, write_json
 from opere_rl.modules.encoders import (
     DepthwiseConv2d,
     MobileNetV3SmallEncoder,
+    dense_depthwise,
     dense_depthwise_pays,
     reachable_taps,
-    tap_selector,
 )
 
 #: Encoders run as one grouped network by the online adapter (2 members × camera and map).
@@ -56,17 +56,6 @@ def layer_shapes(size: int) -> list[tuple[int, int, int, int]]:
     with torch.no_grad():
         encoder(torch.rand(1, 3, size, size))
     return shapes
-
-
-def dense(x: torch.Tensor, weight: torch.Tensor, stride: int) -> torch.Tensor:
-    """The dense per-channel matrix path of a depthwise convolution (zero padding k // 2), whatever the rule says."""
-    batch, channels, side, _ = x.shape
-    kernel = weight.shape[-1]
-    out = (side + 2 * (kernel // 2) - kernel) // stride + 1
-    selector = tap_selector(side, side, (kernel, kernel), (stride, stride), (kernel // 2, kernel // 2), x.dtype, x.device)
-    matrices = (weight.reshape(channels, -1) @ selector).reshape(channels, out * out, side * side)
-    y = torch.bmm(matrices, x.reshape(batch, channels, side * side).permute(1, 2, 0))
-    return y.permute(2, 0, 1).reshape(batch, channels, out, out)
 
 
 def median_ms(fn: Callable[[], Any], repeats: int) -> float:
@@ -90,7 +79,7 @@ def measure(channels: int, side: int, kernel: int, stride: int, batch: int, repe
         return F.conv2d(x, weight, None, stride, pad, 1, channels)
 
     def matrix() -> torch.Tensor:
-        return dense(x, weight, stride)
+        return dense_depthwise(x, weight, None, (stride, stride), (pad, pad))
 
     row = {
         "channels": channels, "side": side, "kernel": kernel, "stride": stride, "batch": batch,

@@ -53,8 +53,13 @@ def to_normalised_float(images: torch.Tensor) -> torch.Tensor:
 def reachable_taps(size: int, kernel: int, stride: int, padding: int) -> tuple[int, int]:
     """The first and last kernel taps (0..kernel-1) that meet the input anywhere on a ``size``-long axis
     (zero padding ``padding`` each side, ``stride``): the taps outside them only ever multiply padding."""
-    out = (size + 2 * padding - kernel) // stride + 1
+    out = conv_output_size(size, kernel, stride, padding)
     return max(0, padding - (out - 1) * stride), min(kernel - 1, padding + size - 1)
+
+
+def conv_output_size(size: int, kernel: int, stride: int, padding: int) -> int:
+    """The output length of a convolution along an axis of ``size`` (zero padding ``padding`` each side, dilation 1)."""
+    return (size + 2 * padding - kernel) // stride + 1
 
 
 def dense_depthwise_pays(batch: int, height: int, width: int, kernel: tuple[int, int], backward: bool) -> bool:
@@ -83,7 +88,7 @@ def tap_selector(height: int, width: int, kernel: tuple[int, int], stride: tuple
     for output pixel o of a zero-padded convolution of an ``height`` × ``width`` map, so that a depthwise
     weight ``[C, kh·kw]`` times it is each channel's dense ``[Ho·Wo, H·W]`` matrix."""
     (kh, kw), (sh, sw), (ph, pw) = kernel, stride, padding
-    out_h, out_w = (height + 2 * ph - kh) // sh + 1, (width + 2 * pw - kw) // sw + 1
+    out_h, out_w = conv_output_size(height, kh, sh, ph), conv_output_size(width, kw, sw, pw)
     with torch.inference_mode(False):  # cached: an ordinary tensor, usable by autograd wherever it was first made
         row_tap = torch.arange(height)[None, :] - sh * torch.arange(out_h)[:, None] + ph  # [Ho, H]
         col_tap = torch.arange(width)[None, :] - sw * torch.arange(out_w)[:, None] + pw  # [Wo, W]
@@ -94,12 +99,26 @@ def tap_selector(height: int, width: int, kernel: tuple[int, int], stride: tuple
         return selector.to(device)
 
 
+def dense_depthwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: tuple[int, int],
+                    padding: tuple[int, int]) -> torch.Tensor:
+    """A zero-padded depthwise convolution (dilation 1) of ``x`` ``[N, C, H, W]`` by ``weight`` ``[C, 1, kh, kw]``
+    as each channel's dense ``[Ho·Wo, H·W]`` matrix (:func:`tap_selector`) applied to its pixels, one ``bmm``:
+    ``[N, C, Ho, Wo]``."""
+    (batch, channels, height, width), (kh, kw) = x.shape, weight.shape[-2:]
+    out_h, out_w = conv_output_size(height, kh, stride[0], padding[0]), conv_output_size(width, kw, stride[1], padding[1])
+    selector = tap_selector(height, width, (kh, kw), tuple(stride), tuple(padding), x.dtype, x.device)
+    matrices = (weight.reshape(channels, kh * kw) @ selector).reshape(channels, out_h * out_w, height * width)
+    y = torch.bmm(matrices, x.reshape(batch, channels, height * width).permute(1, 2, 0))  # [C, Ho·Wo, N]
+    y = y.permute(2, 0, 1).reshape(batch, channels, out_h, out_w)
+    return y if bias is None else y + bias.reshape(-1, 1, 1)
+
+
 def depthwise_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: tuple[int, int],
                      padding: tuple[int, int], dilation: tuple[int, int], groups: int) -> torch.Tensor:
     """``F.conv2d`` of a zero-padded depthwise convolution (dilation 1) of ``x`` ``[N, C, H, W]``, computed as
     what it is on a small map: the per-channel product where one kernel tap alone meets the input (stride
     1: the other taps only ever see padding), else, where it is faster (:func:`dense_depthwise_pays`),
-    each channel's dense ``[Ho·Wo, H·W]`` matrix (:func:`tap_selector`) applied to its pixels."""
+    each channel's dense matrix (:func:`dense_depthwise`)."""
     (kh, kw), (height, width) = weight.shape[-2:], x.shape[-2:]
     if stride == (1, 1):
         top, bottom = reachable_taps(height, kh, 1, padding[0])
@@ -107,15 +126,9 @@ def depthwise_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
         if top == bottom and left == right:
             y = x * weight[:, 0, top, left].reshape(-1, 1, 1)
             return y if bias is None else y + bias.reshape(-1, 1, 1)
-    out_h, out_w = (height + 2 * padding[0] - kh) // stride[0] + 1, (width + 2 * padding[1] - kw) // stride[1] + 1
-    channels, batch = x.shape[-3], x.shape[0]
     backward = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
-    if x.ndim == 4 and dense_depthwise_pays(batch, height, width, (kh, kw), backward):
-        selector = tap_selector(height, width, (kh, kw), tuple(stride), tuple(padding), x.dtype, x.device)
-        matrices = (weight.reshape(channels, kh * kw) @ selector).reshape(channels, out_h * out_w, height * width)
-        y = torch.bmm(matrices, x.reshape(batch, channels, height * width).permute(1, 2, 0))  # [C, Ho·Wo, N]
-        y = y.permute(2, 0, 1).reshape(batch, channels, out_h, out_w)
-        return y if bias is None else y + bias.reshape(-1, 1, 1)
+    if x.ndim == 4 and dense_depthwise_pays(x.shape[0], height, width, (kh, kw), backward):
+        return dense_depthwise(x, weight, bias, stride, padding)
     return F.conv2d(x, weight, bias, stride, padding, dilation, groups)
 
 
