@@ -11,8 +11,9 @@ on one torch thread as each recipe worker and the online adapter run:
   over a dataset at 32 and 64 px;
 - ``online``: latency of ``OnlineTDAdapter.step`` on one transition at 32 and 64 px,
   updating every parameter (``all``) or the heads only (``head``), by TD(0) or
-  (``_window4``) by TD(λ = 0.9) over the recipe's window of 4 on a stream whose s'
-  is the next step's s, p50 and p99
+  (``_window4``) by TD(λ = 0.9) over the recipe's window of 4, on a stream whose s'
+  is the next step's s (as a mission streams in: what a heads-only adapter's
+  feature cache meets), p50 and p99
   over ``--steps`` steps, in a process holding only that model, as a robot runs
   it; with ``--busy N`` also while N busy-loop processes keep the cores busy.
 
@@ -90,19 +91,17 @@ for px in (32, 64):
     out[f"predict_{px}"] = [64 / t for t in timed(predict, 6)]
 flag = torch.zeros(1, dtype=torch.bool)
 for px in (32, 64):
-    transition = TensorDict(**state((), px), next=TensorDict(**state((), px), reward=torch.ones(1), done=flag, terminated=flag))
-    for trainable in ("all", "head"):
-        adapter = OnlineTDAdapter(ensemble().eval(), lr=1e-4, trainable=trainable)
-        out[f"online_{px}_{trainable}"] = timed(lambda: adapter.step(transition), steps)
-    # TD(λ) over the recipe's window of 4 on a stream whose s' is the next step's s, as a mission streams in
+    # a stream whose s' is the next step's s, as a mission streams in
     states = [state((), px) for _ in range(steps + 6)]
-    for trainable in ("all", "head"):
-        stream = iter([TensorDict(**a, next=TensorDict(**b, reward=torch.ones(1), done=flag, terminated=flag))
-                       for a, b in zip(states, states[1:])])
-        adapter = OnlineTDAdapter(ensemble().eval(), lr=1e-4, trainable=trainable, window=4, lmbda=0.9)
-        for _ in range(3):  # fill the window before timing
-            adapter.step(next(stream))
-        out[f"online_{px}_{trainable}_window4"] = timed(lambda: adapter.step(next(stream)), steps)
+    for window, suffix in ((1, ""), (4, "_window4")):  # TD(0), and TD(λ) over the recipe's window of 4
+        for trainable in ("all", "head"):
+            stream = iter([TensorDict(**a, next=TensorDict(**b, reward=torch.ones(1), done=flag, terminated=flag))
+                           for a, b in zip(states, states[1:])])
+            lmbda = 0.9 if window > 1 else 0.0
+            adapter = OnlineTDAdapter(ensemble().eval(), lr=1e-4, trainable=trainable, window=window, lmbda=lmbda)
+            for _ in range(3):  # fill the window before timing
+                adapter.step(next(stream))
+            out[f"online_{px}_{trainable}{suffix}"] = timed(lambda: adapter.step(next(stream)), steps)
 import opere_rl
 out["library"] = opere_rl.__file__
 print(json.dumps(out))

@@ -31,8 +31,8 @@ from tqdm.auto import tqdm
 import numpy as np
 from opere_mc_td_utils import (
     CHECKPOINTS, RunFolder, budget, check_train_config, datasets, decision_points,
-    ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
-    online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
+    ensemble_predictions, epoch_logger, exploration_fraction, is_integer, is_number, make_adapter, make_models, make_scorers,
+    online_predictions, online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
     target_scale, train_dice, train_fqe, train_is, train_mc,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
@@ -276,33 +276,34 @@ def check_config(cfg: DictConfig) -> None:
         raise OpereError(f"protocol must be 'site' or 'transfer', got {cfg.protocol!r}", "protocol")
     if cfg.protocol == "site":
         site = cfg.site
-        if min(site.behaviour_missions, site.validation_missions, site.test_missions, site.closed_loop_missions) < 1:
-            raise OpereError("site.behaviour_missions, validation_missions, test_missions and closed_loop_missions must be >= 1", "site")
+        missions = (site.behaviour_missions, site.validation_missions, site.test_missions, site.closed_loop_missions)
+        if not all(is_integer(n) and n >= 1 for n in missions):
+            raise OpereError("site.behaviour_missions, validation_missions, test_missions and closed_loop_missions must be integers >= 1", "site")
         if site.starts not in ("fixed", "random"):
             raise OpereError(f"site.starts must be 'fixed' or 'random', got {site.starts!r}", "site.starts")
-        if site.budget is not None and (not isinstance(site.budget, int) or site.budget < 2):
+        if site.budget is not None and (not is_integer(site.budget) or site.budget < 2):
             raise OpereError(f"site.budget must be null (each site's own) or an integer >= 2, got {site.budget!r}", "site.budget")
     if cfg.ground_truth not in ("episode", "rollouts"):
         raise OpereError(f"ground_truth must be 'episode' or 'rollouts', got {cfg.ground_truth!r}", "ground_truth")
     counts = (cfg.num_seeds, cfg.workers, cfg.threads, cfg.data.train_episodes, cfg.data.validation_episodes, cfg.data.test_episodes,
               cfg.worlds.train, cfg.worlds.validation, cfg.worlds.test)
-    if min(counts) < 1:
-        raise OpereError("num_seeds, workers, threads, data.*_episodes and worlds.* must be >= 1", "config")
+    if not all(is_integer(n) and n >= 1 for n in counts):
+        raise OpereError("num_seeds, workers, threads, data.*_episodes and worlds.* must be integers >= 1", "config")
     resolve_device(cfg.device)
     lrs = list(cfg.online.lr) if OmegaConf.is_list(cfg.online.lr) else None
-    if not lrs or any(not isinstance(lr, (int, float)) or lr < 0 for lr in lrs):
+    if not lrs or any(not is_number(lr) or lr < 0 for lr in lrs):
         raise OpereError(f"online.lr must be a non-empty list of learning rates >= 0 to choose from, got {cfg.online.lr}", "online.lr")
     if not OmegaConf.is_list(cfg.online.trainable) or not set(cfg.online.trainable) <= {"all", "head"} or not cfg.online.trainable:
         raise OpereError(f"online.trainable must be a non-empty list of 'all' and/or 'head', got {cfg.online.trainable}", "online.trainable")
-    if not OmegaConf.is_list(cfg.online.anchor) or not cfg.online.anchor or any(not isinstance(a, (int, float)) or a < 0 for a in cfg.online.anchor):
+    if not OmegaConf.is_list(cfg.online.anchor) or not cfg.online.anchor or any(not is_number(a) or a < 0 for a in cfg.online.anchor):
         raise OpereError(f"online.anchor must be a non-empty list of weights >= 0, got {cfg.online.anchor}", "online.anchor")
-    if not OmegaConf.is_list(cfg.online.lmbda) or not cfg.online.lmbda or any(not isinstance(x, (int, float)) or not 0 <= x <= 1 for x in cfg.online.lmbda):
+    if not OmegaConf.is_list(cfg.online.lmbda) or not cfg.online.lmbda or any(not is_number(x) or not 0 <= x <= 1 for x in cfg.online.lmbda):
         raise OpereError(f"online.lmbda must be a non-empty list of values in [0, 1], got {cfg.online.lmbda}", "online.lmbda")
-    if not isinstance(cfg.online.window, int) or cfg.online.window < 2:
+    if not is_integer(cfg.online.window) or cfg.online.window < 2:
         raise OpereError(f"online.window must be an integer >= 2 (the TD(λ) window), got {cfg.online.window}", "online.window")
-    if not isinstance(cfg.closed_loop.replan_every, int) or cfg.closed_loop.replan_every < 1:
+    if not is_integer(cfg.closed_loop.replan_every) or cfg.closed_loop.replan_every < 1:
         raise OpereError(f"closed_loop.replan_every must be an integer >= 1, got {cfg.closed_loop.replan_every}", "closed_loop.replan_every")
-    if not 0 <= cfg.online.min_gain < 1:
+    if not is_number(cfg.online.min_gain) or not 0 <= cfg.online.min_gain < 1:
         raise OpereError(f"online.min_gain must be in [0, 1), got {cfg.online.min_gain}", "online.min_gain")
     check_train_config(cfg.train)
 

@@ -387,20 +387,25 @@ def make_scorers(models: dict, target: CandidatePolicy, stride_m: float) -> dict
     }
 
 
-def _is_integer(value) -> bool:
+def is_integer(value) -> bool:
     """An int and not a bool (YAML's ``true`` is Python's ``True``, an int)."""
     return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_number(value) -> bool:
+    """An int or a float and not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def check_train_config(train_cfg) -> None:
     """The ``train`` settings :func:`budget` and the epoch choice read, or an OpereError naming the bad one."""
     patience = train_cfg.patience
-    if patience is not None and (not _is_integer(patience) or patience < 1):
+    if patience is not None and (not is_integer(patience) or patience < 1):
         raise OpereError(f"train.patience must be null (no early stop) or an integer >= 1, got {patience}", "train.patience")
     decay = train_cfg.weight_decay
-    if not isinstance(decay, (int, float)) or isinstance(decay, bool) or decay < 0:
+    if not is_number(decay) or decay < 0:
         raise OpereError(f"train.weight_decay must be a number >= 0, got {train_cfg.weight_decay}", "train.weight_decay")
-    if not _is_integer(train_cfg.image_shift) or train_cfg.image_shift < 0:
+    if not is_integer(train_cfg.image_shift) or train_cfg.image_shift < 0:
         raise OpereError(f"train.image_shift must be an integer >= 0 (pixels; 0: no shift), got {train_cfg.image_shift}",
                          "train.image_shift")
 

@@ -41,7 +41,8 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from opere_mc_td_utils import (
-    RunFolder, budget, check_train_config, datasets, ensemble_predictions, fit_output_units, run_layout, stage_seed, train_mc,
+    RunFolder, budget, check_train_config, datasets, ensemble_predictions, fit_output_units, is_integer, run_layout, stage_seed,
+    train_mc,
 )
 from opere_rl import keys
 from opere_rl.atomic import write_results
@@ -177,11 +178,11 @@ def markdown(cfg: DictConfig, results: dict[str, dict]) -> str:
 def check_config(cfg: DictConfig) -> None:
     check_env_names(cfg.envs)
     counts = list(cfg.counts)
-    if not counts or any(not isinstance(n, int) or n < 2 for n in counts) or counts != sorted(set(counts)):
+    if not counts or any(not is_integer(n) or n < 2 for n in counts) or counts != sorted(set(counts)):
         raise OpereError(f"counts must be increasing mission counts >= 2, got {counts}", "counts")
     site = cfg.site
-    if min(cfg.num_seeds, cfg.workers, cfg.threads, site.validation_missions, site.test_missions) < 1:
-        raise OpereError("num_seeds, workers, threads, site.validation_missions and site.test_missions must be >= 1", "config")
+    if not all(is_integer(n) and n >= 1 for n in (cfg.num_seeds, cfg.workers, cfg.threads, site.validation_missions, site.test_missions)):
+        raise OpereError("num_seeds, workers, threads, site.validation_missions and site.test_missions must be integers >= 1", "config")
     check_train_config(cfg.train)
 
 

@@ -129,3 +129,24 @@ def test_online_adapter_grouped_steps_like_the_loop():
         torch.testing.assert_close(grouped.step(s), loop.step(s), rtol=1e-4, atol=1e-4)
     assert grouped.skipped == loop.skipped == 0
     assert any(not torch.equal(p, q) for p, q in zip(grouped.module.parameters(), offline.parameters()))
+
+
+def test_frozen_grouped_encoders_equal_the_grouped_pass_to_the_last_bit():
+    """The default ensemble's four encoders in eval mode at 32 px: the frozen plan (weights concatenated once) gives
+    encode_grouped's features exactly, at batch 1 and [2, 3]; encoders in train mode are refused."""
+    from opere_rl.modules.grouped import FrozenGroupedEncoders
+
+    value = make_value_ensemble(2, horizon=20, hidden=32, seed=0).eval()
+    encoders = [e for m in value.members for e in m.image_encoders]
+    frozen = FrozenGroupedEncoders(encoders)
+    g = torch.Generator().manual_seed(5)
+    for shape in ((1,), (2, 3)):
+        inputs = [images(shape, 32, g) for _ in encoders]
+        with torch.no_grad():
+            expected = encode_grouped(encoders, inputs)
+        for a, b in zip(frozen(inputs), expected):
+            assert a.shape == (*shape, 576) and torch.equal(a, b)
+    with pytest.raises(ValueError, match="eval mode"):
+        FrozenGroupedEncoders([e.train() for e in encoders])
+    with pytest.raises(TypeError, match="two or more"):
+        FrozenGroupedEncoders(encoders[:1])

@@ -495,3 +495,82 @@ def test_lr_zero_serves_the_offline_ensembles_own_values() -> None:
     torch.testing.assert_close(members, expected["state_value_members"][..., 0], rtol=0, atol=1e-6)
     assert adapter.skipped == 0 and adapter.rollbacks == 0
     assert_same(adapter.module, snapshot(offline))
+
+
+def robot_stream(length: int, jump_at: int, px: int = 32) -> list[TensorDict]:
+    """Transitions as a robot's loop builds them: s' is always the same preallocated image buffers, overwritten in
+    place with each new frame, and s a copy of the previous s' (except into step ``jump_at``: fresh images)."""
+    g = torch.Generator().manual_seed(11)
+    frame = lambda: torch.randint(0, 256, (3, px, px), dtype=torch.uint8, generator=g)  # noqa: E731
+    buffers = {"pixels": frame(), "map_image": frame()}
+    flag = torch.tensor([False])
+
+    def steps():
+        s = {"pixels": frame(), "map_image": frame()}
+        for t in range(length):
+            if t == jump_at:
+                s = {"pixels": frame(), "map_image": frame()}
+            for key in buffers:
+                buffers[key].copy_(frame())
+            yield TensorDict(**s, time_left=torch.tensor([float(length - t)]), next=TensorDict(
+                **buffers, time_left=torch.tensor([float(length - t - 1)]), reward=torch.tensor([0.1 * t]), done=flag,
+                terminated=flag))
+            s = {key: b.clone() for key, b in buffers.items()}
+
+    return steps()
+
+
+#: The states the cache encodes over robot_stream(8, jump_at=5), each once: with TD(0) every s' and the jump's s
+#: (10); with a window of 4 the same up to the jump (6), then, the windows holding the jump taking the unfused path
+#: (the loss encodes its own states), each step's s alone (3); at lr 0 each step's s (8).
+ENCODED = {"head TD(0)": 10, "head TD(lambda) window 4": 9, "lr 0": 8}
+
+
+@pytest.mark.parametrize("name, setting", [("head TD(0)", dict(trainable="head", lr=1e-2)),
+                                           ("head TD(lambda) window 4", dict(trainable="head", lr=1e-2, window=4, lmbda=0.9)),
+                                           ("lr 0", dict(trainable="all", lr=0.0))], ids=list(ENCODED))
+def test_unchanging_encoders_encode_each_state_once_with_the_same_values(name: str, setting: dict) -> None:
+    """Where the encoders cannot change (heads-only, or lr 0), the default MobileNetV3 ensemble's adapter keeps the
+    features of the stream's latest states: over a robot's stream (s' buffers overwritten in place, one jump) it
+    serves the very predictions and member values, and ends at the very weights, of the same adapter encoding every
+    state of every pass, while encoding each state once."""
+    from opere_rl.modules import make_value_ensemble
+
+    offline = make_value_ensemble(2, horizon=20, hidden=128, seed=0).eval()
+    for member in offline.members:  # a trained-looking head, so that TD moves the values
+        torch.nn.init.normal_(member.residual.head[-1].weight, 0, 0.1)
+    cached, uncached = OnlineTDAdapter(offline, **setting), OnlineTDAdapter(offline, **setting)
+    assert cached._features is not None
+    uncached._features = None
+    length, jump_at = 8, 5
+    for a, b in zip(robot_stream(length, jump_at), robot_stream(length, jump_at)):
+        assert torch.equal(cached.step(a), uncached.step(b))
+        assert torch.equal(cached.last_members, uncached.last_members)
+    assert all(torch.equal(p, q) for p, q in zip(cached.module.state_dict().values(), uncached.module.state_dict().values()))
+    learns = setting["lr"] > 0
+    assert learns == any(not torch.equal(p, q) for p, q in zip(cached.module.parameters(), offline.parameters()))
+    assert cached._features.encoded == ENCODED[name]
+    assert cached.skipped == uncached.skipped == 0
+
+
+def test_adapters_whose_encoders_learn_or_batch_norms_move_keep_no_features(default_offline: MinEnsembleValue) -> None:
+    assert OnlineTDAdapter(default_offline, lr=1e-3)._features is None
+    assert OnlineTDAdapter(default_offline, lr=1e-3, trainable="head", train_mode=True)._features is None
+    assert OnlineTDAdapter(default_offline, lr=1e-3, trainable="head")._features is not None
+
+
+def test_a_window_keeps_its_own_copy_of_each_transition() -> None:
+    """TD(λ) over a window of 4 on the default ensemble, fed a robot's stream whose s' buffers are overwritten in place
+    after each step: the same predictions and weights as fed fresh copies of the same transitions. Holding the
+    caller's tensors instead, the window's older s' would turn into the newest frame (its chain broken, its targets
+    wrong)."""
+    from opere_rl.modules import make_value_ensemble
+
+    offline = make_value_ensemble(2, horizon=20, hidden=32, seed=0).eval()
+    for member in offline.members:
+        torch.nn.init.normal_(member.residual.head[-1].weight, 0, 0.1)
+    setting = dict(lr=1e-3, window=4, lmbda=0.9)
+    aliased, copied = OnlineTDAdapter(offline, **setting), OnlineTDAdapter(offline, **setting)
+    for step in robot_stream(6, jump_at=6):
+        assert torch.equal(aliased.step(step), copied.step(step.clone()))
+    assert all(torch.equal(p, q) for p, q in zip(aliased.module.parameters(), copied.module.parameters()))

@@ -243,7 +243,9 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
     "online.lmbda=[1.5]", "online.lmbda=[]", "online.window=1", "online.min_gain=1.0", "online.anchor=[-1.0]",
     "online.trainable=[encoders]", "online.lr=[-0.1]", "closed_loop.replan_every=0", "train.patience=0",
     "train.weight_decay=-0.01", "train.image_shift=-2", "train.image_shift=1.5", "train.image_shift=true",
-    "train.patience=true", "train.weight_decay=true",
+    "train.patience=true", "train.weight_decay=true", "closed_loop.replan_every=true", "online.window=true",
+    "online.lr=[true]", "online.anchor=[true]", "online.lmbda=[true]", "online.min_gain=true", "site.budget=true",
+    "site.budget=50.5",
 ])
 def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
     """check_config (what the recipe runs before anything else) on the recipe's YAML with one bad override."""
@@ -256,6 +258,23 @@ def test_bad_online_settings_are_errors_naming_the_key(override: str) -> None:
     cfg = OmegaConf.merge(OmegaConf.load(RECIPE.with_suffix(".yaml")), OmegaConf.from_dotlist([override]))
     key = override.split("=")[0]
     with pytest.raises(OpereError, match=f"^{key}: {key} must"):
+        opere_mc_td.check_config(cfg)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("num_seeds=true", "config"), ("workers=1.5", "config"), ("worlds.test=true", "config"),
+    ("site.test_missions=true", "site"), ("site.behaviour_missions=2.5", "site"),
+])
+def test_counts_must_be_integers_not_yaml_booleans_or_fractions(override: str, key: str) -> None:
+    """YAML's ``true`` is an int to Python: a count given as ``true`` or ``1.5`` is an error, not one run."""
+    from omegaconf import OmegaConf
+
+    from opere_rl.errors import OpereError
+
+    import opere_mc_td
+
+    cfg = OmegaConf.merge(OmegaConf.load(RECIPE.with_suffix(".yaml")), OmegaConf.from_dotlist([override]))
+    with pytest.raises(OpereError, match=f"^{key}: .*must be integers >= 1"):
         opere_mc_td.check_config(cfg)
 
 

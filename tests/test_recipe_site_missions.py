@@ -103,6 +103,9 @@ def test_baseline_figures_follow_from_the_missions(small_run: Path) -> None:
 
 @pytest.mark.parametrize("override, line", [
     ("counts=[3,2]", "counts: counts must be increasing mission counts >= 2, got [3, 2]"),
+    ("counts=[true,3]", "counts: counts must be increasing mission counts >= 2, got [True, 3]"),
+    ("site.test_missions=true",
+     "config: num_seeds, workers, threads, site.validation_missions and site.test_missions must be integers >= 1"),
     ("train.image_shift=-1", "train.image_shift: train.image_shift must be an integer >= 0 (pixels; 0: no shift), got -1"),
 ])
 def test_bad_settings_are_one_line_and_exit_2(tmp_path: Path, override: str, line: str) -> None:

@@ -114,3 +114,66 @@ def _grouped_batch_norm(norms: list[nn.BatchNorm2d], x: torch.Tensor) -> torch.T
                 norm.running_mean.copy_(block_mean)
                 norm.running_var.copy_(block_var)
     return out
+
+
+class FrozenGroupedEncoders:
+    """:func:`encode_grouped` for G encoders whose tensors do not change, in eval mode, without gradient: each
+    layer's grouped weights are concatenated once and the walk over the G networks is done once, into a flat
+    list of operator calls. The same outputs as :func:`encode_grouped` to the last bit (the same operators on
+    the same tensors); stale once any encoder's parameters or statistics change (build a new one then).
+
+    ``__call__(images)``: as :func:`encode_grouped` (one image ``[..., 3, H, W]`` per encoder, all of one shape).
+    """
+
+    def __init__(self, encoders: Sequence[MobileNetV3SmallEncoder]):
+        if not (len(encoders) > 1 and all(type(e) is MobileNetV3SmallEncoder for e in encoders)):
+            raise TypeError("FrozenGroupedEncoders needs two or more MobileNetV3SmallEncoder")
+        if any(m.training for e in encoders for m in e.modules()):
+            raise ValueError("FrozenGroupedEncoders needs encoders in eval mode")
+        with torch.no_grad():
+            self._layers = _frozen([e.features for e in encoders])
+        self.width_out = encoders[0].out_features
+
+    def __call__(self, images: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        batch_shape, (height, width) = images[0].shape[:-3], images[0].shape[-2:]
+        with torch.no_grad():
+            x = torch.cat([to_normalised_float(image.reshape(-1, 3, height, width)) for image in images], dim=1)
+            for layer in self._layers:
+                x = layer(x)
+            x = x.mean(dim=(-2, -1))
+        return [f.reshape(*batch_shape, self.width_out) for f in x.split(self.width_out, dim=1)]
+
+
+def _frozen(modules: list[nn.Module]) -> list:
+    """:func:`_grouped` of the G parallel ``modules`` (eval mode) as a list of calls on the grouped activations."""
+    m, groups = modules[0], len(modules)
+    if isinstance(m, nn.Conv2d):
+        weight, bias = _cat([k.weight.detach() for k in modules]), _cat([None if k.bias is None else k.bias.detach() for k in modules])
+        conv = depthwise_conv2d if isinstance(m, DepthwiseConv2d) else F.conv2d
+        stride, padding, dilation, conv_groups = m.stride, m.padding, m.dilation, m.groups * groups
+        return [lambda x: conv(x, weight, bias, stride, padding, dilation, conv_groups)]
+    if isinstance(m, nn.BatchNorm2d):
+        mean, var = _cat([n.running_mean for n in modules]), _cat([n.running_var for n in modules])
+        weight, bias = _cat([n.weight.detach() for n in modules]), _cat([n.bias.detach() for n in modules])
+        factor, eps = 0.0 if m.momentum is None else m.momentum, m.eps
+        return [lambda x: F.batch_norm(x, mean, var, weight, bias, False, factor, eps)]
+    if isinstance(m, InvertedResidual):
+        block = _frozen([k.block for k in modules])
+        if not m.use_res_connect:
+            return block
+        return [lambda x: _run(block, x) + x]
+    if isinstance(m, SqueezeExcitation):
+        fc1, fc2 = _frozen([k.fc1 for k in modules]), _frozen([k.fc2 for k in modules])
+        pool, activation, scale_activation = m.avgpool, m.activation, m.scale_activation
+        return [lambda x: scale_activation(_run(fc2, activation(_run(fc1, pool(x))))) * x]
+    if isinstance(m, nn.Sequential) and type(m).forward is nn.Sequential.forward:
+        return [call for layer in zip(*(k.children() for k in modules)) for call in _frozen(list(layer))]
+    if isinstance(m, STATELESS):
+        return [m]
+    raise TypeError(f"cannot run {type(m).__name__} grouped")
+
+
+def _run(layers: list, x: torch.Tensor) -> torch.Tensor:
+    for layer in layers:
+        x = layer(x)
+    return x

@@ -342,14 +342,30 @@ class MinEnsembleValue(TensorDictModuleBase):
                         buffer.copy_(state.get(tuple(name.split(".")))[i])
         return values.movedim(0, -2)
 
-    def _member_values_grouped(self, inputs: list[torch.Tensor]) -> torch.Tensor:
-        """Every member's encoders in one grouped pass (:func:`~opere_rl.modules.grouped.encode_images`), then each
-        member's own head: ``[..., E, 1]``."""
-        n = len(self.members[0].image_encoders)
-        images, rest = inputs[:n], inputs[n:]
+    @property
+    def image_inputs(self) -> int:
+        """How many of ``in_keys`` (the first ones) are images read by the members' encoders (groupable members)."""
+        return len(self.members[0].image_encoders)
+
+    def image_features(self, images: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """Every member's encoder features of ``images`` (one ``[..., 3, H, W]`` per image input, in ``in_keys``
+        order): ``E · n`` tensors ``[..., F]``, member by member. One grouped pass under ``vectorize="grouped"``
+        (:func:`~opere_rl.modules.grouped.encode_images`), else the encoders in turn (groupable members)."""
         encoders = [e for m in self.members for e in m.image_encoders]
-        features = encode_images(encoders, images * len(self.members))
-        return torch.stack([m.from_features(features[i * n:(i + 1) * n], *rest) for i, m in enumerate(self.members)], dim=-2)
+        if self.vectorize == "grouped":
+            return encode_images(encoders, list(images) * len(self.members))
+        return [encoder(image) for encoder, image in zip(encoders, list(images) * len(self.members))]
+
+    def member_values_from_features(self, features: Sequence[torch.Tensor], rest: Sequence[torch.Tensor] = ()) -> torch.Tensor:
+        """Every member's value ``[..., E, 1]`` from :meth:`image_features`' output and the inputs after the
+        images (``rest``: e.g. the time left), each member's own head."""
+        n = self.image_inputs
+        return torch.stack([m.from_features(list(features[i * n:(i + 1) * n]), *rest) for i, m in enumerate(self.members)], dim=-2)
+
+    def _member_values_grouped(self, inputs: list[torch.Tensor]) -> torch.Tensor:
+        """Every member's encoders in one grouped pass, then each member's own head: ``[..., E, 1]``."""
+        n = self.image_inputs
+        return self.member_values_from_features(self.image_features(inputs[:n]), inputs[n:])
 
     def member_values(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Every member's value of the state in ``tensordict``: ``[..., E, 1]`` (nothing written)."""

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from opere_rl.keys import NEXT
 from opere_rl.modules.value import eval_mode
 from opere_rl.objectives.value import TD0ValueLoss, TDLambdaValueLoss, member_values_of
+from opere_rl.online.features import FeatureCache
 from opere_rl.online.guard import DEFAULT_BAND_STDS, ValueBand, WeightSnapshot
 from opere_rl.training import module_device, torch_threads
 
@@ -100,6 +101,12 @@ class OnlineTDAdapter:
         trainable: ``"all"`` (every parameter of θ') or ``"head"`` (only the
             parameters of the members' MLP heads, those named ``...head...``:
             the encoders stay at their offline weights and get no gradient).
+            Where the encoders do not change (``"head"``, or ``lr`` 0) on a
+            groupable module in eval mode, the encoders' features of the
+            stream's latest states are kept
+            (:class:`~opere_rl.online.features.FeatureCache`): each state is
+            encoded once, not as s' and again as s (and T + 1 times in a
+            window of T), with the same values to the last bit.
         anchor: weight of an L2 pull of the trained parameters back to their
             offline values, added to the TD(0) loss (0: none).
         window: with ``window`` > 1, each update is semi-gradient TD(λ) over
@@ -214,6 +221,8 @@ class OnlineTDAdapter:
             for name, param in self.module.named_parameters():
                 param.requires_grad_("head" in name.split("."))
         self.trainable, self.anchor = trainable, float(anchor)
+        frozen_encoders = trainable == "head" or lr == 0
+        self._features = FeatureCache(self.module, self.window + 1) if frozen_encoders and groupable and not train_mode else None
         self._params = [p for p in self.module.parameters() if p.requires_grad]
         if not self._params:
             raise ValueError(f"the value module has no parameters to adapt (trainable={trainable!r})")
@@ -238,6 +247,8 @@ class OnlineTDAdapter:
         self.skipped = 0
         self.rollbacks = 0
         self._recent.clear()
+        if self._features is not None:
+            self._features.clear()
         self.last_members: torch.Tensor | None = None
         self._last_good_prediction: torch.Tensor | None = None
         self._last_good_members: torch.Tensor | None = None
@@ -290,6 +301,9 @@ class OnlineTDAdapter:
         """The estimate ``[..., 1]`` and the member values ``[..., E, 1]``."""
         keys = self.loss.tensor_keys
         with torch.no_grad(), eval_mode(self.module):
+            if self._features is not None and tensordict.batch_size == (1,):  # a stream's state: cached
+                members = self._features.member_values(tensordict)
+                return members.min(dim=-2).values, members
             out = self.module(tensordict.copy())
             return out.get(keys.value), member_values_of(out, keys.value, keys.value_members)
 
@@ -309,6 +323,9 @@ class OnlineTDAdapter:
         states = TensorDict(batch_size=[steps.shape[0] + 1])
         for key in self.module.in_keys:
             states.set(key, torch.cat([steps.get(key), steps.get(NEXT).get(key)[-1:]]))
+        if self._features is not None:
+            members = self._features.member_values(states)
+            return members, members[-2:-1].min(dim=-2).values.detach(), members[-2:]
         out = self.module(states)
         keys = self.loss.tensor_keys
         members = member_values_of(out, keys.value, keys.value_members)
@@ -414,7 +431,8 @@ class OnlineTDAdapter:
             self.skipped += updates
             self._recent.clear()
             return
-        self._recent.append(transition)
+        if self.window_loss is not None:  # a copy: a caller may overwrite its buffers in place before the window is done
+            self._recent.append(transition.clone())
         for done in range(updates):
             first = members if done == 0 else None
             if not self._update(steps, first, fused=members is not None):  # θ' did not change: the rest would repeat it
