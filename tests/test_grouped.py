@@ -132,14 +132,19 @@ def test_online_adapter_grouped_steps_like_the_loop():
 
 
 def test_frozen_grouped_encoders_equal_the_grouped_pass_to_the_last_bit():
-    """The default ensemble's four encoders in eval mode at 32 px: the frozen plan (weights concatenated once) gives
-    encode_grouped's features exactly, at batch 1 and [2, 3]; encoders in train mode are refused."""
+    """The default ensemble's four encoders in eval mode at 32 px, their BatchNorm statistics estimated on images as a
+    trained module's are: the frozen plan (weights concatenated once) gives encode_grouped's features exactly, at
+    batch 1 and [2, 3]; encoders in train mode are refused."""
     from opere_rl.modules.grouped import FrozenGroupedEncoders
+    from opere_rl.training import recalibrate_batchnorm
 
-    value = make_value_ensemble(2, horizon=20, hidden=32, seed=0).eval()
+    value = make_value_ensemble(2, horizon=20, hidden=32, seed=0)
+    g = torch.Generator().manual_seed(5)
+    calibration = TensorDict(pixels=images((32,), 32, g), map_image=images((32,), 32, g), time_left=torch.ones(32, 1),
+                             batch_size=[32])
+    recalibrate_batchnorm(value, calibration, value.in_keys, batch_size=16, seed=0)
     encoders = [e for m in value.members for e in m.image_encoders]
     frozen = FrozenGroupedEncoders(encoders)
-    g = torch.Generator().manual_seed(5)
     for shape in ((1,), (2, 3)):
         inputs = [images(shape, 32, g) for _ in encoders]
         with torch.no_grad():

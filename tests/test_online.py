@@ -498,24 +498,24 @@ def test_lr_zero_serves_the_offline_ensembles_own_values() -> None:
 
 
 def robot_stream(length: int, jump_at: int, px: int = 32) -> list[TensorDict]:
-    """Transitions as a robot's loop builds them: s' is always the same preallocated image buffers, overwritten in
-    place with each new frame, and s a copy of the previous s' (except into step ``jump_at``: fresh images)."""
+    """Transitions as a robot's loop builds them, double-buffered: s is the buffer pair that was the previous step's
+    s', and s' the other pair, overwritten in place with the new frame (so each step overwrites the s of the step
+    before it); into step ``jump_at`` s's buffers are overwritten with fresh images (a jump)."""
     g = torch.Generator().manual_seed(11)
     frame = lambda: torch.randint(0, 256, (3, px, px), dtype=torch.uint8, generator=g)  # noqa: E731
-    buffers = {"pixels": frame(), "map_image": frame()}
+    buffers = [{"pixels": frame(), "map_image": frame()} for _ in range(2)]
     flag = torch.tensor([False])
 
     def steps():
-        s = {"pixels": frame(), "map_image": frame()}
         for t in range(length):
-            if t == jump_at:
-                s = {"pixels": frame(), "map_image": frame()}
-            for key in buffers:
-                buffers[key].copy_(frame())
+            s, s_next = buffers[t % 2], buffers[(t + 1) % 2]
+            for key in s_next:
+                if t == jump_at:
+                    s[key].copy_(frame())
+                s_next[key].copy_(frame())
             yield TensorDict(**s, time_left=torch.tensor([float(length - t)]), next=TensorDict(
-                **buffers, time_left=torch.tensor([float(length - t - 1)]), reward=torch.tensor([0.1 * t]), done=flag,
+                **s_next, time_left=torch.tensor([float(length - t - 1)]), reward=torch.tensor([0.1 * t]), done=flag,
                 terminated=flag))
-            s = {key: b.clone() for key, b in buffers.items()}
 
     return steps()
 
@@ -526,28 +526,39 @@ def robot_stream(length: int, jump_at: int, px: int = 32) -> list[TensorDict]:
 ENCODED = {"head TD(0)": 10, "head TD(lambda) window 4": 9, "lr 0": 8}
 
 
-@pytest.mark.parametrize("name, setting", [("head TD(0)", dict(trainable="head", lr=1e-2)),
-                                           ("head TD(lambda) window 4", dict(trainable="head", lr=1e-2, window=4, lmbda=0.9)),
+@pytest.mark.parametrize("name, setting", [("head TD(0)", dict(trainable="head", lr=1e-4)),
+                                           ("head TD(lambda) window 4", dict(trainable="head", lr=1e-4, window=4, lmbda=0.9)),
                                            ("lr 0", dict(trainable="all", lr=0.0))], ids=list(ENCODED))
 def test_unchanging_encoders_encode_each_state_once_with_the_same_values(name: str, setting: dict) -> None:
     """Where the encoders cannot change (heads-only, or lr 0), the default MobileNetV3 ensemble's adapter keeps the
-    features of the stream's latest states: over a robot's stream (s' buffers overwritten in place, one jump) it
-    serves the very predictions and member values, and ends at the very weights, of the same adapter encoding every
-    state of every pass, while encoding each state once."""
+    features of the stream's latest states: over a robot's double-buffered stream (one jump) it
+    serves the predictions and member values, and ends at the weights, of the same adapter encoding every state of
+    every pass, while encoding each state once. The encoders' BatchNorm statistics are estimated on images first, as
+    in every trained module: then a state's features at batch 1 and in a pair differ in float rounding (~1e-6), so
+    learning settings agree to rounding (the learning rate small: Adam turns the rounding of a gradient near 0 into
+    a step of ±lr); at lr 0 each state is encoded alone either way, and agrees to the bit."""
     from opere_rl.modules import make_value_ensemble
+    from opere_rl.training import recalibrate_batchnorm
 
-    offline = make_value_ensemble(2, horizon=20, hidden=128, seed=0).eval()
+    offline = make_value_ensemble(2, horizon=20, hidden=128, seed=0)
+    g = torch.Generator().manual_seed(3)
+    images = lambda: torch.randint(0, 256, (32, 3, 32, 32), dtype=torch.uint8, generator=g)  # noqa: E731
+    calibration = TensorDict(pixels=images(), map_image=images(), time_left=torch.ones(32, 1), batch_size=[32])
+    recalibrate_batchnorm(offline, calibration, offline.in_keys, batch_size=16, seed=0)  # leaves it in eval mode
     for member in offline.members:  # a trained-looking head, so that TD moves the values
-        torch.nn.init.normal_(member.residual.head[-1].weight, 0, 0.1)
+        torch.nn.init.normal_(member.residual.head[-1].weight, 0, 0.1, generator=g)
     cached, uncached = OnlineTDAdapter(offline, **setting), OnlineTDAdapter(offline, **setting)
     assert cached._features is not None
     uncached._features = None
+    learns = setting["lr"] > 0
+    same = (lambda a, b: torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)) if learns else (
+        lambda a, b: torch.testing.assert_close(a, b, rtol=0, atol=0))
     length, jump_at = 8, 5
     for a, b in zip(robot_stream(length, jump_at), robot_stream(length, jump_at)):
-        assert torch.equal(cached.step(a), uncached.step(b))
-        assert torch.equal(cached.last_members, uncached.last_members)
-    assert all(torch.equal(p, q) for p, q in zip(cached.module.state_dict().values(), uncached.module.state_dict().values()))
-    learns = setting["lr"] > 0
+        same(cached.step(a), uncached.step(b))
+        same(cached.last_members, uncached.last_members)
+    for p, q in zip(cached.module.state_dict().values(), uncached.module.state_dict().values()):
+        same(p, q)
     assert learns == any(not torch.equal(p, q) for p, q in zip(cached.module.parameters(), offline.parameters()))
     assert cached._features.encoded == ENCODED[name]
     assert cached.skipped == uncached.skipped == 0
@@ -560,10 +571,10 @@ def test_adapters_whose_encoders_learn_or_batch_norms_move_keep_no_features(defa
 
 
 def test_a_window_keeps_its_own_copy_of_each_transition() -> None:
-    """TD(λ) over a window of 4 on the default ensemble, fed a robot's stream whose s' buffers are overwritten in place
-    after each step: the same predictions and weights as fed fresh copies of the same transitions. Holding the
-    caller's tensors instead, the window's older s' would turn into the newest frame (its chain broken, its targets
-    wrong)."""
+    """TD(λ) over a window of 4 on the default ensemble, fed a robot's double-buffered stream (each step overwrites
+    the buffers of the s before it): the same predictions and weights as fed fresh copies of the same transitions.
+    Holding the caller's tensors instead, the window's older steps would turn into the newest frames (its chain
+    broken, its targets wrong)."""
     from opere_rl.modules import make_value_ensemble
 
     offline = make_value_ensemble(2, horizon=20, hidden=32, seed=0).eval()

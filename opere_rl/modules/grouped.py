@@ -16,7 +16,7 @@ call of a small network costs more than its arithmetic (MobileNetV3-Small at
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -144,11 +144,15 @@ class FrozenGroupedEncoders:
         return [f.reshape(*batch_shape, self.width_out) for f in x.split(self.width_out, dim=1)]
 
 
-def _frozen(modules: list[nn.Module]) -> list:
+Layer = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _frozen(modules: list[nn.Module]) -> list[Layer]:
     """:func:`_grouped` of the G parallel ``modules`` (eval mode) as a list of calls on the grouped activations."""
     m, groups = modules[0], len(modules)
     if isinstance(m, nn.Conv2d):
-        weight, bias = _cat([k.weight.detach() for k in modules]), _cat([None if k.bias is None else k.bias.detach() for k in modules])
+        weight = _cat([k.weight.detach() for k in modules])
+        bias = _cat([None if k.bias is None else k.bias.detach() for k in modules])
         conv = depthwise_conv2d if isinstance(m, DepthwiseConv2d) else F.conv2d
         stride, padding, dilation, conv_groups = m.stride, m.padding, m.dilation, m.groups * groups
         return [lambda x: conv(x, weight, bias, stride, padding, dilation, conv_groups)]
@@ -156,7 +160,8 @@ def _frozen(modules: list[nn.Module]) -> list:
         mean, var = _cat([n.running_mean for n in modules]), _cat([n.running_var for n in modules])
         weight, bias = _cat([n.weight.detach() for n in modules]), _cat([n.bias.detach() for n in modules])
         factor, eps = 0.0 if m.momentum is None else m.momentum, m.eps
-        return [lambda x: F.batch_norm(x, mean, var, weight, bias, False, factor, eps)]
+        batch_stats = mean is None  # eval mode without running statistics normalises with the batch's, as _grouped does
+        return [lambda x: F.batch_norm(x, mean, var, weight, bias, batch_stats, factor, eps)]
     if isinstance(m, InvertedResidual):
         block = _frozen([k.block for k in modules])
         if not m.use_res_connect:
@@ -173,7 +178,7 @@ def _frozen(modules: list[nn.Module]) -> list:
     raise TypeError(f"cannot run {type(m).__name__} grouped")
 
 
-def _run(layers: list, x: torch.Tensor) -> torch.Tensor:
+def _run(layers: list[Layer], x: torch.Tensor) -> torch.Tensor:
     for layer in layers:
         x = layer(x)
     return x

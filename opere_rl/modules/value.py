@@ -356,7 +356,8 @@ class MinEnsembleValue(TensorDictModuleBase):
             return encode_images(encoders, list(images) * len(self.members))
         return [encoder(image) for encoder, image in zip(encoders, list(images) * len(self.members))]
 
-    def member_values_from_features(self, features: Sequence[torch.Tensor], rest: Sequence[torch.Tensor] = ()) -> torch.Tensor:
+    def member_values_from_features(self, features: Sequence[torch.Tensor],
+                                    rest: Sequence[torch.Tensor] = ()) -> torch.Tensor:
         """Every member's value ``[..., E, 1]`` from :meth:`image_features`' output and the inputs after the
         images (``rest``: e.g. the time left), each member's own head."""
         n = self.image_inputs

@@ -106,7 +106,8 @@ class OnlineTDAdapter:
             stream's latest states are kept
             (:class:`~opere_rl.online.features.FeatureCache`): each state is
             encoded once, not as s' and again as s (and T + 1 times in a
-            window of T), with the same values to the last bit.
+            window of T): the same values up to float rounding (a state
+            encoded alone instead of in a pair), to the bit at ``lr`` 0.
         anchor: weight of an L2 pull of the trained parameters back to their
             offline values, added to the TD(0) loss (0: none).
         window: with ``window`` > 1, each update is semi-gradient TD(λ) over

@@ -18,10 +18,12 @@ class FeatureCache:
 
     A state's features are then a function of its images alone, and a stream meets each state more than
     once: as s' of one step and s of the next, and in a window of T steps T + 1 times. Only the states not
-    held are encoded, in one pass, the same as a pass over all of them to the last bit (eval mode computes
-    every sample of a small batch alike); under ``vectorize="grouped"`` through
-    :class:`~opere_rl.modules.grouped.FrozenGroupedEncoders` (the grouped weights concatenated once), the
-    same again. The caller keeps the encoders fixed while the cache lives (:meth:`clear` otherwise).
+    held are encoded, in one pass: the same features as a pass over all of them up to float rounding (a
+    state encoded alone and in a pair differ by ~1e-6: the kernels for one sample and for two sum in other
+    orders); under ``vectorize="grouped"`` through
+    :class:`~opere_rl.modules.grouped.FrozenGroupedEncoders` (the grouped weights concatenated once: the
+    grouped pass's outputs to the last bit). Held images are copies: a caller may overwrite its buffers in
+    place. The caller keeps the encoders fixed while the cache lives (:meth:`clear` otherwise).
 
     Args:
         module: the value module (members with ``image_encoders`` and ``from_features``: ``groupable``).
