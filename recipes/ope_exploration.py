@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.argtypes import is_integer, is_number
 from opere_rl.atomic import write_results
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, FrontierPolicy, NearestFrontierPolicy, TargetPolicy, ground_truth_values
 from opere_rl.envs.policies import TARGET_WEIGHTS, CandidatePolicy, FrontierWeights, as_tensordict_module
@@ -90,12 +91,12 @@ def true_values(cfg: DictConfig, policies: dict[str, CandidatePolicy], starts: l
 
 def check_config(cfg: DictConfig) -> None:
     check_env_names([cfg.env_name], "env_name")
-    if min(cfg.worlds, cfg.episodes_per_world, cfg.truth_rollouts, cfg.processes) < 1:
-        raise OpereError("worlds, episodes_per_world, truth_rollouts and processes must be >= 1", "config")
+    if not all(is_integer(n) and n >= 1 for n in (cfg.worlds, cfg.episodes_per_world, cfg.truth_rollouts, cfg.processes)):
+        raise OpereError("worlds, episodes_per_world, truth_rollouts and processes must be integers >= 1", "config")
     unknown = sorted(set(cfg.methods) - set(METHODS))
     if unknown or not cfg.methods:
         raise OpereError(f"methods must be a non-empty list of {list(METHODS)}, got unknown {unknown}", "methods")
-    if not 0.0 <= cfg.gamma <= 1.0:
+    if not is_number(cfg.gamma) or not 0.0 <= cfg.gamma <= 1.0:
         raise OpereError(f"gamma must be in [0, 1], got {cfg.gamma}", "gamma")
 
 

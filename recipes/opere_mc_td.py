@@ -31,12 +31,13 @@ from tqdm.auto import tqdm
 import numpy as np
 from opere_mc_td_utils import (
     CHECKPOINTS, RunFolder, budget, check_train_config, datasets, decision_points,
-    ensemble_predictions, epoch_logger, exploration_fraction, is_integer, is_number, make_adapter, make_models, make_scorers,
-    online_predictions, online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
+    ensemble_predictions, epoch_logger, exploration_fraction, make_adapter, make_models, make_scorers, online_predictions,
+    online_settings, q_state_values, rank, regret_picks, run_layout, save_atomic, stage_seed,
     target_scale, train_dice, train_fqe, train_is, train_mc,
 )
 from opere_mc_td_report import BASELINES, PLANNERS, aggregate, figures, write_report
 from opere_rl import keys
+from opere_rl.argtypes import is_integer, is_number
 from opere_rl.data import episodes_of
 from opere_rl.envs import ExplorationEnv, TargetPolicy, ground_truth_values
 from opere_rl.envs.rollout import replay_states

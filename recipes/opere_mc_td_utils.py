@@ -30,6 +30,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from opere_rl import keys
+from opere_rl.argtypes import is_integer, is_number
 from opere_rl.atomic import write_atomic
 from opere_rl.data import gather_rows, load_dataset, with_time_left
 from opere_rl.envs import BehaviourPolicy, ExplorationEnv, TargetPolicy, expert_choice
@@ -385,16 +386,6 @@ def make_scorers(models: dict, target: CandidatePolicy, stride_m: float) -> dict
         "DICE": q_scorer(models["DICE"]),
         **{name: predictor_scorer(models[name], stride_m) for name in (TIME_ONLY, COVERAGE_ONLY, POSE) if name in models},
     }
-
-
-def is_integer(value) -> bool:
-    """An int and not a bool (YAML's ``true`` is Python's ``True``, an int)."""
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def is_number(value) -> bool:
-    """An int or a float and not a bool."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def check_train_config(train_cfg) -> None:

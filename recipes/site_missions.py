@@ -41,10 +41,10 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from opere_mc_td_utils import (
-    RunFolder, budget, check_train_config, datasets, ensemble_predictions, fit_output_units, is_integer, run_layout, stage_seed,
-    train_mc,
+    RunFolder, budget, check_train_config, datasets, ensemble_predictions, fit_output_units, run_layout, stage_seed, train_mc,
 )
 from opere_rl import keys
+from opere_rl.argtypes import is_integer
 from opere_rl.atomic import write_results
 from opere_rl.data import episodes_of
 from opere_rl.envs import TargetPolicy

@@ -34,6 +34,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from opere_rl import keys
+from opere_rl.argtypes import is_integer
 from opere_rl.atomic import write_results
 from opere_rl.envs import BehaviourPolicy, TargetPolicy
 from opere_rl.envs.simulate import WorldEpisode, episode_seed, simulate_in_worlds
@@ -191,15 +192,17 @@ def check_config(cfg: DictConfig) -> None:
         plans = cfg.plans
         if not 2 <= plans.folds <= len(plans.names):
             raise OpereError(f"plans.folds must be in [2, {len(plans.names)} plans], got {plans.folds}", "plans.folds")
-        if min(plans.subsets, default=0) < 1 or plans.test_starts < 1:
-            raise OpereError(f"plans.subsets (start poses per training plan) and plans.test_starts must be >= 1, "
+        if not plans.subsets or not all(is_integer(n) and n >= 1 for n in (*plans.subsets, plans.test_starts)):
+            raise OpereError(f"plans.subsets (start poses per training plan) and plans.test_starts must be integers >= 1, "
                              f"got {list(plans.subsets)} and {plans.test_starts}", "plans.subsets")
         if max(plans.subsets) + plans.test_starts > WORLDS_PER_RUN:
             raise OpereError(f"plans.subsets and plans.test_starts must fit in one run's {WORLDS_PER_RUN} world seeds", "plans.subsets")
-    if min(cfg.subsets, default=0) < 2 or max(cfg.subsets) > cfg.train_worlds:
+    if not cfg.subsets or not all(is_integer(n) and 2 <= n <= cfg.train_worlds for n in cfg.subsets):
         raise OpereError(f"subsets must be training-world counts in [2, train_worlds={cfg.train_worlds}], got {list(cfg.subsets)}", "subsets")
-    if cfg.test_worlds < 1 or cfg.test_episodes < 1 or cfg.processes < 1 or cfg.folds < 2 or cfg.n_bootstrap < 10:
-        raise OpereError("need test_worlds, test_episodes, processes >= 1, folds >= 2 and n_bootstrap >= 10", "config")
+    counts = (cfg.train_worlds, cfg.test_worlds, cfg.test_episodes, cfg.processes, cfg.folds, cfg.n_bootstrap)
+    if not all(is_integer(n) for n in counts) or min(cfg.test_worlds, cfg.test_episodes, cfg.processes) < 1 or cfg.folds < 2 \
+            or cfg.n_bootstrap < 10:
+        raise OpereError("need integers: test_worlds, test_episodes, processes >= 1, folds >= 2 and n_bootstrap >= 10", "config")
     if cfg.train_worlds + cfg.test_worlds > WORLDS_PER_RUN:
         raise OpereError(f"train_worlds + test_worlds must fit in one run's {WORLDS_PER_RUN} world seeds", "train_worlds")
 

@@ -80,3 +80,19 @@ def test_bad_method_is_one_line_and_exit_2(tmp_path):
         "ope_exploration: error: methods: methods must be a non-empty list of "
         "['mc', 'is', 'pdis', 'dr', 'wis', 'wpdis', 'wdr', 'fqe', 'dualdice', 'bestdice'], got unknown ['magic']"]
     assert not (tmp_path / "x" / "results.json").exists()
+
+
+@pytest.mark.parametrize("override", ["worlds=true", "episodes_per_world=1.5", "processes=true", "gamma=true"])
+def test_counts_and_gamma_must_be_numbers_not_yaml_booleans(override: str) -> None:
+    """YAML's ``true`` is an int to Python: as a count or a discount it is an error naming the key, not 1."""
+    from omegaconf import OmegaConf
+
+    from opere_rl.errors import OpereError
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import ope_exploration
+
+    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "ope_exploration.yaml"), OmegaConf.from_dotlist([override]))
+    key = "gamma" if override.startswith("gamma") else "config"
+    with pytest.raises(OpereError, match=f"^{key}: "):
+        ope_exploration.check_config(cfg)

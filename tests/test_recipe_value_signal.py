@@ -137,3 +137,18 @@ def test_bad_plan_folds_are_one_line_and_exit_2(tmp_path: Path) -> None:
     result = run_recipe(tmp_path / "bad", "envs=[kth]", "plans.folds=9")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == ["value_signal: error: plans.folds: plans.folds must be in [2, 8 plans], got 9"]
+
+
+@pytest.mark.parametrize("override, key", [("subsets=[2.5,3]", "subsets"), ("test_worlds=true", "config"),
+                                           ("folds=2.5", "config"), ("n_bootstrap=true", "config")])
+def test_counts_must_be_integers_not_yaml_booleans_or_fractions(override: str, key: str) -> None:
+    from omegaconf import OmegaConf
+
+    from opere_rl.errors import OpereError
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import value_signal
+
+    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "value_signal.yaml"), OmegaConf.from_dotlist([override]))
+    with pytest.raises(OpereError, match=f"^{key}: "):
+        value_signal.check_config(cfg)
