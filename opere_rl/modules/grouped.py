@@ -48,10 +48,17 @@ def encode_grouped(encoders: Sequence[MobileNetV3SmallEncoder], images: Sequence
     encoder's parameters and, in train mode, each encoder's BatchNorm running statistics (none where a
     BatchNorm does not track them, as under ``torch.vmap`` in :func:`~opere_rl.modules.value.batch_statistics_only`).
     """
+    features = [e.features for e in encoders]
+    return _pooled(lambda x: _grouped(features, x), images, encoders[0].out_features)
+
+
+def _pooled(network: Callable[[torch.Tensor], torch.Tensor], images: Sequence[torch.Tensor],
+            width_out: int) -> list[torch.Tensor]:
+    """The G ``images`` ``[..., 3, H, W]`` normalised and stacked along channels ``[N, G·3, H, W]``, through the grouped
+    feature ``network``, globally average-pooled and split back into each encoder's features ``[..., width_out]``."""
     batch_shape, (height, width) = images[0].shape[:-3], images[0].shape[-2:]
     x = torch.cat([to_normalised_float(image.reshape(-1, 3, height, width)) for image in images], dim=1)
-    x = _grouped([e.features for e in encoders], x).mean(dim=(-2, -1))  # global average pooling
-    width_out = encoders[0].out_features
+    x = network(x).mean(dim=(-2, -1))
     return [f.reshape(*batch_shape, width_out) for f in x.split(width_out, dim=1)]
 
 
@@ -135,13 +142,8 @@ class FrozenGroupedEncoders:
         self.width_out = encoders[0].out_features
 
     def __call__(self, images: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        batch_shape, (height, width) = images[0].shape[:-3], images[0].shape[-2:]
         with torch.no_grad():
-            x = torch.cat([to_normalised_float(image.reshape(-1, 3, height, width)) for image in images], dim=1)
-            for layer in self._layers:
-                x = layer(x)
-            x = x.mean(dim=(-2, -1))
-        return [f.reshape(*batch_shape, self.width_out) for f in x.split(self.width_out, dim=1)]
+            return _pooled(lambda x: _run(self._layers, x), images, self.width_out)
 
 
 Layer = Callable[[torch.Tensor], torch.Tensor]
